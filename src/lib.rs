@@ -1,0 +1,15 @@
+//! # safemargin
+//!
+//! Registration-aware, statistically guaranteed safety margins around a kidney tumor for
+//! robot-assisted partial nephrectomy.
+//!
+//! The pipeline follows the paper's sections:
+//! register the swab (II-A) → ensemble of registrations (II-B) → overall positive-margin risk
+//! (II-C) and point risk (II-D) → margin growth (II-E) → outputs. See [`pipeline`] for the
+//! entry point and `ARCHITECTURE.md` for the module map.
+
+pub mod error;
+pub mod math;
+pub mod volume;
+
+pub use error::{Error, Result};
