@@ -10,6 +10,8 @@
 
 pub mod error;
 pub mod math;
+pub mod mesh;
+pub mod registration;
 pub mod volume;
 
 pub use error::{Error, Result};

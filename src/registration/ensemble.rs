@@ -1,0 +1,265 @@
+//! The registration ensemble (paper II-B): Nr registrations of the nominally registered swab
+//! with fresh measurement noise, optional bootstrap resampling, and a random rigid
+//! perturbation P_i of the start. Member i's **error transform** is E_i = G_i · P_i, where G_i
+//! is the ICP result; a perfect registration gives E_i = I. A voxel displayed at x truly lies
+//! at E_i⁻¹ x.
+//!
+//! Members run in parallel (rayon) with a serial twin; each has its own seed derived from the
+//! master seed, so results do not depend on the thread count.
+
+use std::io::Write;
+use std::path::Path;
+
+use rand::{Rng, SeedableRng};
+use rand_distr::{Distribution, Normal};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::error::{InputError, OutputError, RegistrationError};
+use crate::math::{iso_from_matrix, rigid_about, Iso3, Matrix4, Point3, Vector3};
+use crate::registration::icp::{icp, IcpOptions};
+use crate::registration::target::Target;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EnsembleOptions {
+    /// Nr, the number of registrations.
+    pub n_registrations: usize,
+    /// σ of the fresh isotropic measurement noise added to every swab point (mm).
+    pub noise_sd_mm: f64,
+    /// Resample the swab points with replacement for each member.
+    pub bootstrap: bool,
+    /// Perturbation half-ranges: rotation vector components (deg) about the swab centroid.
+    pub perturb_rotation_deg: [f64; 3],
+    /// Perturbation half-ranges: translation (mm).
+    pub perturb_translation_mm: [f64; 3],
+    /// A member is a wrong fit when its RMSE exceeds this factor times the expected RMSE
+    /// √(nominal² + σ²).
+    pub wrong_fit_factor: f64,
+}
+
+impl Default for EnsembleOptions {
+    fn default() -> Self {
+        Self {
+            n_registrations: 2000,
+            noise_sd_mm: 1.0,
+            bootstrap: false,
+            perturb_rotation_deg: [5.0; 3],
+            perturb_translation_mm: [5.0; 3],
+            wrong_fit_factor: 1.5,
+        }
+    }
+}
+
+/// One ensemble member.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Member {
+    /// E_i = G_i · P_i.
+    pub error: Iso3,
+    /// Perturbation parameters (rotation vector deg, translation mm).
+    pub perturbation: [f64; 6],
+    pub rmse_mm: f64,
+    pub iterations: usize,
+    pub converged: bool,
+    pub wrong_fit: bool,
+}
+
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Ensemble {
+    pub members: Vec<Member>,
+}
+
+/// SplitMix64 finaliser: decorrelates member seeds derived from one master seed.
+pub fn mix_seed(master: u64, index: u64) -> u64 {
+    let mut z = master ^ index.wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(0x632B_E59B_D9B4_E019);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+fn run_member(
+    i: usize,
+    swab_image: &[Point3],
+    center: &Point3,
+    target: &dyn Target,
+    opts: &EnsembleOptions,
+    icp_opts: &IcpOptions,
+    seed: u64,
+    expected_rmse: f64,
+) -> Result<Member, RegistrationError> {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(mix_seed(seed, i as u64));
+    let noise = Normal::new(0.0, opts.noise_sd_mm.max(0.0)).map_err(|_| RegistrationError::Diverged)?;
+    let n = swab_image.len();
+    let mut pts = Vec::with_capacity(n);
+    for j in 0..n {
+        let src = if opts.bootstrap { swab_image[rng.random_range(0..n)] } else { swab_image[j] };
+        let e = Vector3::new(noise.sample(&mut rng), noise.sample(&mut rng), noise.sample(&mut rng));
+        pts.push(src + e);
+    }
+    let mut params = [0.0; 6];
+    for a in 0..3 {
+        params[a] = opts.perturb_rotation_deg[a] * (2.0 * rng.random::<f64>() - 1.0);
+        params[a + 3] = opts.perturb_translation_mm[a] * (2.0 * rng.random::<f64>() - 1.0);
+    }
+    let rv = Vector3::new(params[0], params[1], params[2]).map(f64::to_radians);
+    let p = rigid_about(center, &rv, &Vector3::new(params[3], params[4], params[5]));
+    let perturbed: Vec<Point3> = pts.iter().map(|q| p * q).collect();
+    let g = icp(&perturbed, target, &Iso3::identity(), icp_opts)?;
+    let error = g.transform * p;
+    Ok(Member {
+        error,
+        perturbation: params,
+        rmse_mm: g.rmse_mm,
+        iterations: g.iterations,
+        converged: g.converged,
+        wrong_fit: g.rmse_mm > opts.wrong_fit_factor * expected_rmse,
+    })
+}
+
+/// Run the ensemble on the swab already mapped into the image frame by the nominal
+/// registration. `nominal_rmse_mm` sets the wrong-fit threshold. `progress` is called once
+/// per finished member. `parallel = false` runs the serial twin.
+#[allow(clippy::too_many_arguments)]
+pub fn run(
+    swab_image: &[Point3],
+    target: &dyn Target,
+    opts: &EnsembleOptions,
+    icp_opts: &IcpOptions,
+    nominal_rmse_mm: f64,
+    seed: u64,
+    parallel: bool,
+    progress: Option<&(dyn Fn() + Sync)>,
+) -> Result<Ensemble, RegistrationError> {
+    let center = super::centroid(swab_image);
+    let expected = (nominal_rmse_mm.powi(2) + opts.noise_sd_mm.powi(2)).sqrt();
+    let one = |i: usize| {
+        let r = run_member(i, swab_image, &center, target, opts, icp_opts, seed, expected);
+        if let Some(p) = progress {
+            p();
+        }
+        r
+    };
+    let members: Result<Vec<Member>, _> = if parallel {
+        (0..opts.n_registrations).into_par_iter().map(one).collect()
+    } else {
+        (0..opts.n_registrations).map(one).collect()
+    };
+    Ok(Ensemble { members: members? })
+}
+
+/// 3×4 affine `[R | t]` of a transform, row-major.
+pub fn affine12(t: &Iso3) -> [f64; 12] {
+    let m = t.to_homogeneous();
+    [m[(0, 0)], m[(0, 1)], m[(0, 2)], m[(0, 3)], m[(1, 0)], m[(1, 1)], m[(1, 2)], m[(1, 3)], m[(2, 0)], m[(2, 1)], m[(2, 2)], m[(2, 3)]]
+}
+
+pub const CSV_HEADER: &str = "r00,r01,r02,r10,r11,r12,r20,r21,r22,t0,t1,t2,rmse_mm,iterations,converged";
+
+impl Ensemble {
+    pub fn len(&self) -> usize {
+        self.members.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.members.is_empty()
+    }
+
+    /// A_i = E_i⁻¹ as 3×4 affines: where a displayed point truly lies.
+    pub fn true_from_displayed(&self, exclude_wrong_fits: bool) -> Vec<[f64; 12]> {
+        self.members
+            .iter()
+            .filter(|m| !(exclude_wrong_fits && m.wrong_fit))
+            .map(|m| affine12(&m.error.inverse()))
+            .collect()
+    }
+
+    pub fn wrong_fits(&self) -> usize {
+        self.members.iter().filter(|m| m.wrong_fit).count()
+    }
+
+    /// Fraction of the variance of the error displacement at `at` (E_i·at − at) explained by a
+    /// linear model in the perturbation parameters (R²). Near 1: the ensemble measures where
+    /// ICP stopped from each start (non-convergence), not registration uncertainty.
+    pub fn r2_on_perturbation(&self, at: &Point3) -> f64 {
+        let n = self.members.len();
+        if n < 8 {
+            return f64::NAN;
+        }
+        let x = nalgebra::DMatrix::from_fn(n, 7, |r, c| if c == 0 { 1.0 } else { self.members[r].perturbation[c - 1] });
+        let y = nalgebra::DMatrix::from_fn(n, 3, |r, c| (self.members[r].error * at - at)[c]);
+        let xtx = x.transpose() * &x;
+        let Some(chol) = xtx.cholesky() else { return f64::NAN };
+        let beta = chol.solve(&(x.transpose() * &y));
+        let res = &y - &x * beta;
+        let mean = y.row_mean();
+        let mut ss_tot = 0.0;
+        for r in 0..n {
+            for c in 0..3 {
+                ss_tot += (y[(r, c)] - mean[c]).powi(2);
+            }
+        }
+        if ss_tot <= 0.0 {
+            return 0.0;
+        }
+        1.0 - res.norm_squared() / ss_tot
+    }
+
+    pub fn write_csv(&self, path: &Path) -> Result<(), OutputError> {
+        let f = std::fs::File::create(path).map_err(|e| OutputError::io(path, e))?;
+        let mut w = std::io::BufWriter::new(f);
+        let io = |e| OutputError::io(path, e);
+        writeln!(w, "{CSV_HEADER}").map_err(io)?;
+        for m in &self.members {
+            let a = affine12(&m.error);
+            writeln!(
+                w,
+                "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
+                a[0], a[1], a[2], a[4], a[5], a[6], a[8], a[9], a[10], a[3], a[7], a[11], m.rmse_mm, m.iterations, m.converged as u8
+            )
+            .map_err(io)?;
+        }
+        w.flush().map_err(io)
+    }
+
+    pub fn read_csv(path: &Path) -> Result<Self, InputError> {
+        let text = std::fs::read_to_string(path).map_err(|e| InputError::Io { path: path.to_path_buf(), source: e })?;
+        Self::parse_csv(&text, path)
+    }
+
+    pub fn parse_csv(text: &str, path: &Path) -> Result<Self, InputError> {
+        let perr = |line: usize, msg: String| InputError::Parse { path: path.to_path_buf(), line, msg };
+        let mut lines = text.lines().enumerate();
+        match lines.next() {
+            Some((_, h)) if h.trim() == CSV_HEADER => {}
+            Some((_, h)) => return Err(perr(1, format!("header must be '{CSV_HEADER}', got '{}'", h.chars().take(120).collect::<String>()))),
+            None => return Err(perr(1, "empty file".into())),
+        }
+        let mut members = Vec::new();
+        for (ln, line) in lines {
+            if line.trim().is_empty() {
+                continue;
+            }
+            let f: Vec<&str> = line.split(',').collect();
+            if f.len() != 15 {
+                return Err(perr(ln + 1, format!("{} fields, expected 15", f.len())));
+            }
+            let mut v = [0.0; 12];
+            for c in 0..12 {
+                v[c] = f[c].trim().parse::<f64>().ok().filter(|x| x.is_finite()).ok_or_else(|| perr(ln + 1, format!("column {} '{}' is not a finite number", c + 1, f[c])))?;
+            }
+            let rmse = f[12].trim().parse::<f64>().map_err(|_| perr(ln + 1, format!("rmse_mm '{}' is not a number", f[12])))?;
+            let iterations = f[13].trim().parse::<usize>().map_err(|_| perr(ln + 1, format!("iterations '{}' is not an integer", f[13])))?;
+            let converged = match f[14].trim() {
+                "1" | "true" => true,
+                "0" | "false" => false,
+                o => return Err(perr(ln + 1, format!("converged '{o}' must be 0 or 1"))),
+            };
+            let m = Matrix4::new(v[0], v[1], v[2], v[9], v[3], v[4], v[5], v[10], v[6], v[7], v[8], v[11], 0.0, 0.0, 0.0, 1.0);
+            let error = iso_from_matrix(&m, 1e-6).ok_or_else(|| perr(ln + 1, "rotation part is not a rotation matrix".into()))?;
+            members.push(Member { error, perturbation: [0.0; 6], rmse_mm: rmse, iterations, converged, wrong_fit: false });
+        }
+        if members.is_empty() {
+            return Err(InputError::Invalid { path: path.to_path_buf(), msg: "no ensemble members".into() });
+        }
+        Ok(Ensemble { members })
+    }
+}

@@ -1,0 +1,165 @@
+//! Iterative closest point: point-to-point (Besl & McKay; closed-form Kabsch/Umeyama step) and
+//! point-to-plane (Chen & Medioni; linearised 6×6 normal equations), returning the result as
+//! data (transform, RMSE, iterations, converged, inliers).
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::RegistrationError;
+use crate::math::{Iso3, Matrix3, Point3, UnitQuat, Vector3};
+use crate::registration::target::Target;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum IcpMetric {
+    /// The paper's: closest target vertex, closed-form rigid step.
+    PointToPoint,
+    /// Closest point on the triangle mesh, residual along the face normal.
+    PointToPlane,
+}
+
+impl std::fmt::Display for IcpMetric {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            IcpMetric::PointToPoint => "point_to_point",
+            IcpMetric::PointToPlane => "point_to_plane",
+        })
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct IcpOptions {
+    pub metric: IcpMetric,
+    pub max_iterations: usize,
+    /// Converged when an update rotates less than this (rad) ...
+    pub tol_rotation_rad: f64,
+    /// ... and translates less than this (mm).
+    pub tol_translation_mm: f64,
+    /// Correspondences farther than this are ignored (`None`: keep all).
+    pub max_correspondence_mm: Option<f64>,
+}
+
+impl Default for IcpOptions {
+    fn default() -> Self {
+        Self {
+            metric: IcpMetric::PointToPlane,
+            max_iterations: 60,
+            tol_rotation_rad: 1e-6,
+            tol_translation_mm: 1e-5,
+            max_correspondence_mm: None,
+        }
+    }
+}
+
+/// Result of one registration: `target_from_source` and its quality.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct IcpResult {
+    pub transform: Iso3,
+    /// RMS distance from the transformed source points to their closest target points (mm).
+    pub rmse_mm: f64,
+    pub iterations: usize,
+    pub converged: bool,
+    pub inliers: usize,
+}
+
+/// Closed-form least-squares rigid transform mapping `src[i]` onto `dst[i]` (Kabsch).
+pub fn kabsch(src: &[Point3], dst: &[Point3]) -> Option<Iso3> {
+    let n = src.len();
+    if n < 3 || dst.len() != n {
+        return None;
+    }
+    let cs = src.iter().fold(Vector3::zeros(), |a, p| a + p.coords) / n as f64;
+    let cd = dst.iter().fold(Vector3::zeros(), |a, p| a + p.coords) / n as f64;
+    let mut h = Matrix3::zeros();
+    for (s, d) in src.iter().zip(dst) {
+        h += (s.coords - cs) * (d.coords - cd).transpose();
+    }
+    rotation_from_cross_covariance(&h).map(|r| {
+        let t = cd - r * cs;
+        Iso3::from_parts(t.into(), r)
+    })
+}
+
+fn rotation_from_cross_covariance(h: &Matrix3) -> Option<UnitQuat> {
+    let svd = h.svd(true, true);
+    let (u, vt) = (svd.u?, svd.v_t?);
+    let v = vt.transpose();
+    let d = (v * u.transpose()).determinant().signum();
+    let dm = Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, d));
+    let r = v * dm * u.transpose();
+    Some(UnitQuat::from_matrix(&r))
+}
+
+/// Run ICP from `init` (`target_from_source`).
+pub fn icp(source: &[Point3], target: &dyn Target, init: &Iso3, opts: &IcpOptions) -> Result<IcpResult, RegistrationError> {
+    let mut t = *init;
+    let mut moved = vec![Point3::origin(); source.len()];
+    let mut matched = vec![Point3::origin(); source.len()];
+    let mut normals = vec![Vector3::zeros(); source.len()];
+    let mut rmse = f64::INFINITY;
+    let mut inliers = 0;
+    let max_d2 = opts.max_correspondence_mm.map_or(f64::INFINITY, |d| d * d);
+    for it in 1..=opts.max_iterations {
+        // Correspondences (the dominant cost).
+        let mut sse = 0.0;
+        inliers = 0;
+        for p in source {
+            let x = t * p;
+            let (q, n) = target.closest(&x);
+            let d2 = (x - q).norm_squared();
+            sse += d2;
+            if d2 <= max_d2 {
+                moved[inliers] = x;
+                matched[inliers] = q;
+                normals[inliers] = n;
+                inliers += 1;
+            }
+        }
+        rmse = (sse / source.len() as f64).sqrt();
+        if inliers < 6 {
+            return Ok(IcpResult { transform: t, rmse_mm: rmse, iterations: it, converged: false, inliers });
+        }
+        let delta = match opts.metric {
+            IcpMetric::PointToPoint => kabsch(&moved[..inliers], &matched[..inliers]),
+            IcpMetric::PointToPlane => point_to_plane_step(&moved[..inliers], &matched[..inliers], &normals[..inliers]),
+        }
+        .ok_or(RegistrationError::Diverged)?;
+        t = delta * t;
+        if !t.translation.vector.iter().all(|v| v.is_finite()) {
+            return Err(RegistrationError::Diverged);
+        }
+        let (ang, tr) = (delta.rotation.angle(), delta.translation.vector.norm());
+        if ang < opts.tol_rotation_rad && tr < opts.tol_translation_mm {
+            return Ok(IcpResult { transform: t, rmse_mm: rmse, iterations: it, converged: true, inliers });
+        }
+    }
+    Ok(IcpResult { transform: t, rmse_mm: rmse, iterations: opts.max_iterations, converged: false, inliers })
+}
+
+/// One Gauss–Newton step of point-to-plane ICP: minimise Σ ((R x + t − q)·n)² with R ≈ I + [ω]×.
+/// Solved about the centroid of `x` for conditioning; returns the full rigid update.
+fn point_to_plane_step(x: &[Point3], q: &[Point3], n: &[Vector3]) -> Option<Iso3> {
+    let c = x.iter().fold(Vector3::zeros(), |a, p| a + p.coords) / x.len() as f64;
+    let mut ata = nalgebra::Matrix6::<f64>::zeros();
+    let mut atb = nalgebra::Vector6::<f64>::zeros();
+    for ((xi, qi), ni) in x.iter().zip(q).zip(n) {
+        let xc = xi.coords - c;
+        let cr = xc.cross(ni);
+        let row = nalgebra::Vector6::new(cr.x, cr.y, cr.z, ni.x, ni.y, ni.z);
+        let r = (qi - xi).dot(ni);
+        ata += row * row.transpose();
+        atb += row * r;
+    }
+    // Tiny Tikhonov term keeps flat patches (unconstrained in-plane motion) solvable.
+    let tr = ata.trace().max(1e-12);
+    for d in 0..6 {
+        ata[(d, d)] += 1e-9 * tr;
+    }
+    let sol = ata.cholesky()?.solve(&atb);
+    let w = Vector3::new(sol[0], sol[1], sol[2]);
+    let tv = Vector3::new(sol[3], sol[4], sol[5]);
+    let r = UnitQuat::from_scaled_axis(w);
+    // x' = R (x - c) + c + t
+    let t = c - r * c + tv;
+    Some(Iso3::from_parts(t.into(), r))
+}

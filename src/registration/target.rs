@@ -1,0 +1,109 @@
+//! Nearest-neighbour backends: what ICP registers the swab to. Two real implementations
+//! (hence the trait): the paper's randomly downsampled surface vertices (k-d tree, kiddo)
+//! and the closest point on the triangle mesh (parry's BVH).
+
+use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use parry3d_f64::shape::CompositeShapeRef;
+
+use crate::error::RegistrationError;
+use crate::math::{Point3, Vector3};
+use crate::mesh::TriMesh;
+
+/// A surface to register to: closest point and the surface normal there.
+pub trait Target: Sync {
+    fn closest(&self, p: &Point3) -> (Point3, Vector3);
+    /// Number of target points (vertices kept, or mesh vertices).
+    fn size(&self) -> usize;
+}
+
+/// Point cloud target (surface vertices with their normals) in a k-d tree.
+pub struct PointTarget {
+    points: Vec<Point3>,
+    normals: Vec<Vector3>,
+    tree: ImmutableKdTree<f64, 3>,
+}
+
+impl PointTarget {
+    pub fn new(points: Vec<Point3>, normals: Vec<Vector3>) -> Result<Self, RegistrationError> {
+        if points.is_empty() {
+            return Err(RegistrationError::EmptyTarget);
+        }
+        let arr: Vec<[f64; 3]> = points.iter().map(|p| [p.x, p.y, p.z]).collect();
+        let tree = ImmutableKdTree::new_from_slice(&arr);
+        Ok(Self { points, normals, tree })
+    }
+
+    pub fn points(&self) -> &[Point3] {
+        &self.points
+    }
+}
+
+impl Target for PointTarget {
+    #[inline]
+    fn closest(&self, p: &Point3) -> (Point3, Vector3) {
+        let nn = self.tree.nearest_one::<SquaredEuclidean>(&[p.x, p.y, p.z]);
+        let i = nn.item as usize;
+        (self.points[i], self.normals[i])
+    }
+    fn size(&self) -> usize {
+        self.points.len()
+    }
+}
+
+/// Exact closest point on a triangle mesh (point-to-plane uses its face normal).
+pub struct MeshTarget {
+    mesh: parry3d_f64::shape::TriMesh,
+    normals: Vec<Vector3>,
+    n_vertices: usize,
+}
+
+impl MeshTarget {
+    pub fn new(mesh: &TriMesh) -> Result<Self, RegistrationError> {
+        if mesh.is_empty() {
+            return Err(RegistrationError::EmptyTarget);
+        }
+        let normals = (0..mesh.triangles.len())
+            .map(|t| {
+                let n = mesh.face_normal(t);
+                let l = n.norm();
+                if l > 0.0 {
+                    n / l
+                } else {
+                    Vector3::z()
+                }
+            })
+            .collect();
+        let m = parry3d_f64::shape::TriMesh::new(mesh.vertices.clone(), mesh.triangles.clone())
+            .map_err(|_| RegistrationError::EmptyTarget)?;
+        Ok(Self { mesh: m, normals, n_vertices: mesh.vertices.len() })
+    }
+}
+
+impl Target for MeshTarget {
+    #[inline]
+    fn closest(&self, p: &Point3) -> (Point3, Vector3) {
+        let (tri, (proj, _)) = CompositeShapeRef(&self.mesh).project_local_point_and_get_feature(p);
+        (proj.point, self.normals[tri as usize])
+    }
+    fn size(&self) -> usize {
+        self.n_vertices
+    }
+}
+
+/// The vertices (and vertex normals) to use as a point target: all of them, or a random
+/// subset of `count`, chosen reproducibly from `seed`.
+pub fn downsample_vertices(mesh: &TriMesh, count: Option<usize>, seed: u64) -> (Vec<Point3>, Vec<Vector3>) {
+    use rand::seq::SliceRandom;
+    use rand::SeedableRng;
+    let normals = mesh.vertex_normals();
+    let mut idx: Vec<usize> = (0..mesh.vertices.len()).collect();
+    if let Some(c) = count {
+        if c < idx.len() {
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+            idx.shuffle(&mut rng);
+            idx.truncate(c);
+            idx.sort_unstable();
+        }
+    }
+    (idx.iter().map(|&i| mesh.vertices[i]).collect(), idx.iter().map(|&i| normals[i]).collect())
+}
