@@ -9,6 +9,7 @@
 //! entry point and `ARCHITECTURE.md` for the module map.
 
 pub mod error;
+pub mod margin;
 pub mod math;
 pub mod mesh;
 pub mod registration;

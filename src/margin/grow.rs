@@ -1,0 +1,425 @@
+//! Margin growth (paper II-E). Start with the analysed shell = the 26-connected ring around
+//! the tumor. Repeat: compute the overall risk r (II-C); stop when r ≤ α (or its Wilson upper
+//! bound ≤ α); otherwise move the top fraction f = f_max·(r − α)/(1 − α) (at least one
+//! voxel) of the shell, ranked by point risk (II-D; variable margin) or by Euclidean distance
+//! (uniform margin), into the margin and update the shell incrementally.
+
+use std::time::Instant;
+
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::error::MarginError;
+use crate::margin::risk::{count_hits, sample_offsets, wilson_upper, NearestRule, RiskModel};
+use crate::margin::{neighbours26, Roi};
+use crate::math::Point3;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Method {
+    /// Ranked by point risk (Mahalanobis distance under the ensemble).
+    Variable,
+    /// Ranked by Euclidean distance to the tumor.
+    Uniform,
+}
+
+impl std::fmt::Display for Method {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Method::Variable => "variable",
+            Method::Uniform => "uniform",
+        })
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GrowOptions {
+    /// Risk tolerance α: the accepted probability of a positive margin.
+    pub alpha: f64,
+    /// f_max, the largest fraction of the shell moved in one iteration.
+    pub f_max: f64,
+    /// Stop on the Wilson 95 % upper bound of the risk instead of its estimate.
+    pub stop_on_upper_bound: bool,
+    /// Test the 8 voxel corners instead of the centre.
+    pub corners: bool,
+    /// Tumor point used for the Mahalanobis distance.
+    pub nearest_rule: NearestRule,
+    pub max_iterations: usize,
+    /// What the transfer fraction f is a fraction of.
+    pub transfer_base: TransferBase,
+}
+
+/// The set whose size, times f, gives the number of voxels moved per iteration.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TransferBase {
+    /// The whole analysed shell (the paper). While r = 1 this moves f_max of the shell per
+    /// iteration wherever the risk is, thickening the margin where the error is small.
+    Shell,
+    /// The shell voxels at risk: those that land inside the tumor under at least one of the
+    /// first 1024 members, plus each hitting member's first hit. The voxels moved are still
+    /// the riskiest of the whole shell; only their number changes.
+    AtRisk,
+}
+
+impl Default for GrowOptions {
+    fn default() -> Self {
+        Self { alpha: 0.01, f_max: 0.8, stop_on_upper_bound: false, corners: false, nearest_rule: NearestRule::Mahalanobis, max_iterations: 5000, transfer_base: TransferBase::AtRisk }
+    }
+}
+
+/// One row of `iterations.csv`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct IterationLog {
+    pub iteration: usize,
+    pub shell_voxels: usize,
+    pub margin_voxels: usize,
+    pub risk: f64,
+    pub risk_upper: f64,
+    pub moved: usize,
+}
+
+/// The grown margin and how it was grown.
+#[derive(Debug, Clone)]
+pub struct GrowResult {
+    pub method: Method,
+    /// Margin voxels (1) on the ROI grid (tumor excluded).
+    pub margin: Vec<u8>,
+    /// The final analysed shell (linear ROI indices).
+    pub shell: Vec<u32>,
+    pub log: Vec<IterationLog>,
+    pub hits: usize,
+    pub n_members: usize,
+    pub risk: f64,
+    pub risk_upper: f64,
+    /// Mahalanobis distance (not squared) of every final-shell voxel.
+    pub shell_mahalanobis: Vec<f64>,
+    pub seconds: f64,
+}
+
+const FREE: u8 = 0;
+const TUMOR: u8 = 1;
+const MARGIN: u8 = 2;
+const SHELL: u8 = 3;
+
+fn reach_slack(roi: &Roi, corners: bool) -> f64 {
+    roi.spacing_mm * 3f64.sqrt() / 2.0 * if corners { 2.0 } else { 1.0 } + 1e-9
+}
+
+/// Overall risk of a shell (fast path): the number of hitting members, and the shell
+/// voxels that were the first hit of some member.
+pub fn overall_hits_detail(roi: &Roi, model: &RiskModel, bounds: &[f64], shell: &[u32], corners: bool) -> (usize, Vec<u32>) {
+    let mut sorted: Vec<(f64, Point3, u32)> = shell.iter().map(|&i| (roi.dist_mm[i as usize], roi.geometry.world_of(i as usize), i)).collect();
+    sorted.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.2.cmp(&b.2)));
+    let pts: Vec<(f64, Point3)> = sorted.iter().map(|s| (s.0, s.1)).collect();
+    let offsets = sample_offsets(corners, roi.spacing_mm);
+    let (hits, first) = count_hits(model, bounds, reach_slack(roi, corners), &pts, &offsets, &roi.tumor_lookup());
+    (hits, first.into_iter().map(|p| sorted[p].2).collect())
+}
+
+/// Overall risk of a shell (fast path), as the number of hitting members.
+pub fn overall_hits(roi: &Roi, model: &RiskModel, bounds: &[f64], shell: &[u32], corners: bool) -> usize {
+    overall_hits_detail(roi, model, bounds, shell, corners).0
+}
+
+/// Members used to estimate which shell voxels are at risk (see [`TransferBase::AtRisk`]).
+pub const AT_RISK_SAMPLE: usize = 1024;
+
+/// Shell voxels that land inside the tumor under at least one of the first
+/// [`AT_RISK_SAMPLE`] members.
+fn at_risk_voxels(roi: &Roi, model: &RiskModel, bounds: &[f64], shell: &[u32], corners: bool) -> Vec<u32> {
+    let offsets = sample_offsets(corners, roi.spacing_mm);
+    let tumor = roi.tumor_lookup();
+    let slack = reach_slack(roi, corners);
+    let m = model.len().min(AT_RISK_SAMPLE);
+    shell
+        .par_iter()
+        .copied()
+        .filter(|&v| {
+            let x = roi.geometry.world_of(v as usize);
+            let d = roi.dist_mm[v as usize];
+            (0..m).any(|i| d <= bounds[i] + slack && offsets.iter().any(|o| tumor.contains(&crate::margin::risk::apply(&model.affines[i], &(x + o)))))
+        })
+        .collect()
+}
+
+/// Initial analysed shell: voxels 26-adjacent to `solid` (tumor ∪ margin) and not in it.
+pub fn shell_of(roi: &Roi, solid: &[u8]) -> Result<Vec<u32>, MarginError> {
+    let nb = neighbours26();
+    let dims = roi.geometry.dims;
+    let mut out = Vec::new();
+    for idx in 0..solid.len() {
+        if solid[idx] != 0 {
+            continue;
+        }
+        let [i, j, k] = roi.geometry.unlinear(idx);
+        let touches = nb.iter().any(|o| {
+            let (a, b, c) = (i as i64 + o[0], j as i64 + o[1], k as i64 + o[2]);
+            a >= 0 && b >= 0 && c >= 0 && (a as usize) < dims[0] && (b as usize) < dims[1] && (c as usize) < dims[2]
+                && solid[roi.geometry.linear(a as usize, b as usize, c as usize)] != 0
+        });
+        if touches {
+            if roi.on_border(idx) {
+                return Err(MarginError::RoiExhausted { iterations: 0, risk: f64::NAN, padding_mm: roi.padding_mm });
+            }
+            out.push(idx as u32);
+        }
+    }
+    Ok(out)
+}
+
+/// Grow a margin by `method` until the overall risk under `model` is at most α.
+pub fn grow(roi: &Roi, model: &RiskModel, method: Method, opts: &GrowOptions, progress: Option<&(dyn Fn(f64) + Sync)>) -> Result<GrowResult, MarginError> {
+    super::validate_alpha(opts.alpha)?;
+    if model.is_empty() {
+        return Err(MarginError::Invalid("the ensemble has no members".into()));
+    }
+    if !(opts.f_max > 0.0 && opts.f_max <= 1.0) {
+        return Err(MarginError::Invalid(format!("f_max = {} must be in (0, 1]", opts.f_max)));
+    }
+    let start = Instant::now();
+    let n = model.len();
+    let (centre, radius) = roi.bounding_ball();
+    let bounds = model.displacement_bounds(&centre, radius);
+    let key = |idx: u32| -> f64 {
+        match method {
+            Method::Variable => roi.mahalanobis_d2(model, idx as usize, opts.nearest_rule),
+            Method::Uniform => roi.dist_mm[idx as usize],
+        }
+    };
+    let mut state: Vec<u8> = roi.tumor.iter().map(|&t| if t != 0 { TUMOR } else { FREE }).collect();
+    let shell0 = shell_of(roi, &roi.tumor)?;
+    for &s in &shell0 {
+        state[s as usize] = SHELL;
+    }
+    let keys0: Vec<f64> = shell0.par_iter().map(|&i| key(i)).collect();
+    let mut shell: Vec<(f64, u32)> = keys0.into_iter().zip(shell0).collect();
+    let mut margin_voxels = 0usize;
+    let mut log = Vec::new();
+    let nb = neighbours26();
+    let mut iteration = 0usize;
+    loop {
+        let idx: Vec<u32> = shell.iter().map(|s| s.1).collect();
+        let (hits, first_hits) = overall_hits_detail(roi, model, &bounds, &idx, opts.corners);
+        let risk = hits as f64 / n as f64;
+        let upper = wilson_upper(hits, n);
+        let mut entry = IterationLog { iteration, shell_voxels: shell.len(), margin_voxels, risk, risk_upper: upper, moved: 0 };
+        if let Some(p) = progress {
+            p(risk);
+        }
+        let done = if opts.stop_on_upper_bound { upper <= opts.alpha } else { risk <= opts.alpha };
+        if done {
+            log.push(entry);
+            let margin: Vec<u8> = state.iter().map(|&s| (s == MARGIN) as u8).collect();
+            let shell_mahalanobis = idx.par_iter().map(|&i| roi.mahalanobis_d2(model, i as usize, opts.nearest_rule).sqrt()).collect();
+            return Ok(GrowResult {
+                method,
+                margin,
+                shell: idx,
+                log,
+                hits,
+                n_members: n,
+                risk,
+                risk_upper: upper,
+                shell_mahalanobis,
+                seconds: start.elapsed().as_secs_f64(),
+            });
+        }
+        if iteration >= opts.max_iterations {
+            return Err(MarginError::NoConvergence { iterations: iteration, risk, alpha: opts.alpha });
+        }
+        let f = opts.f_max * (risk - opts.alpha).max(0.0) / (1.0 - opts.alpha);
+        let base = match opts.transfer_base {
+            TransferBase::Shell => shell.len(),
+            TransferBase::AtRisk => {
+                let mut at_risk = at_risk_voxels(roi, model, &bounds, &idx, opts.corners);
+                at_risk.extend(first_hits);
+                at_risk.sort_unstable();
+                at_risk.dedup();
+                at_risk.len()
+            }
+        };
+        let m = ((f * base as f64).ceil() as usize).clamp(1, shell.len());
+        // Riskiest first: smallest key; ties broken by index for determinism.
+        let cmp = |a: &(f64, u32), b: &(f64, u32)| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1));
+        if m < shell.len() {
+            shell.select_nth_unstable_by(m - 1, cmp);
+        }
+        let moved: Vec<u32> = shell[..m].iter().map(|s| s.1).collect();
+        shell.drain(..m);
+        for &v in &moved {
+            state[v as usize] = MARGIN;
+        }
+        margin_voxels += moved.len();
+        let mut fresh: Vec<u32> = Vec::new();
+        for &v in &moved {
+            let [i, j, k] = roi.geometry.unlinear(v as usize);
+            for o in &nb {
+                // Moved voxels are never on the border (border shell voxels stop the growth),
+                // so all neighbours are inside the grid.
+                let u = roi.geometry.linear((i as i64 + o[0]) as usize, (j as i64 + o[1]) as usize, (k as i64 + o[2]) as usize);
+                if state[u] == FREE {
+                    if roi.on_border(u) {
+                        return Err(MarginError::RoiExhausted { iterations: iteration + 1, risk, padding_mm: roi.padding_mm });
+                    }
+                    state[u] = SHELL;
+                    fresh.push(u as u32);
+                }
+            }
+        }
+        let fresh_keys: Vec<f64> = fresh.par_iter().map(|&i| key(i)).collect();
+        shell.extend(fresh_keys.into_iter().zip(fresh));
+        entry.moved = m;
+        log.push(entry);
+        iteration += 1;
+    }
+}
+
+/// Overall risk of an existing margin (tumor ∪ margin on the ROI grid) under `model`.
+pub fn risk_of_margin(roi: &Roi, model: &RiskModel, margin: &[u8], corners: bool) -> Result<(usize, usize), MarginError> {
+    let solid: Vec<u8> = roi.tumor.iter().zip(margin).map(|(&t, &m)| (t != 0 || m != 0) as u8).collect();
+    let shell = shell_of(roi, &solid)?;
+    let (centre, radius) = roi.bounding_ball();
+    let bounds = model.displacement_bounds(&centre, radius);
+    Ok((overall_hits(roi, model, &bounds, &shell, corners), model.len()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::margin::risk::{count_hits_brute_force, TumorLookup};
+    use crate::math::{Iso3, Vector3};
+    use crate::registration::ensemble::affine12;
+    use crate::volume::Geometry;
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, Normal};
+
+    /// A ball tumor of `radius` mm centred in a cube grid.
+    fn ball_roi(radius: f64, spacing: f64, pad: f64) -> Roi {
+        let half = radius + pad;
+        let n = (2.0 * half / spacing).ceil() as usize + 1;
+        let g = Geometry::axis_aligned([n, n, n], Point3::new(-half, -half, -half), spacing).unwrap();
+        let tumor: Vec<u8> = (0..g.len()).map(|i| (g.world_of(i).coords.norm() <= radius) as u8).collect();
+        let kidney = vec![1u8; g.len()];
+        Roi::from_grid(g, tumor, kidney, pad)
+    }
+
+    fn translations(ts: &[Vector3]) -> RiskModel {
+        // E_i = translation by -t  => true = displayed + t.
+        let aff = ts.iter().map(|t| affine12(&Iso3::translation(t.x, t.y, t.z))).collect();
+        RiskModel::new(aff, 0.4f64.powi(2) / 12.0)
+    }
+
+    /// Extent of tumor ∪ margin from the centre along a direction, minus the tumor's.
+    fn thickness_along(roi: &Roi, margin: &[u8], dir: Vector3) -> f64 {
+        let mut t_end = 0.0;
+        let mut m_end = 0.0;
+        let step = roi.spacing_mm / 4.0;
+        let mut s = 0.0;
+        while s < 40.0 {
+            let p = Point3::origin() + dir * s;
+            if let Some(i) = roi.geometry.nearest_voxel(&p) {
+                if roi.tumor[i] != 0 {
+                    t_end = s;
+                }
+                if roi.tumor[i] != 0 || margin[i] != 0 {
+                    m_end = s;
+                }
+            }
+            s += step;
+        }
+        m_end - t_end
+    }
+
+    #[test]
+    fn translation_ensemble_gives_margin_of_that_thickness_along_its_axis_only() {
+        let roi = ball_roi(6.0, 0.4, 6.0);
+        let d = 2.4;
+        let ts: Vec<Vector3> = (0..200).map(|i| Vector3::new(if i % 2 == 0 { d } else { -d }, 0.0, 0.0)).collect();
+        let model = translations(&ts);
+        let opts = GrowOptions { alpha: 0.05, ..Default::default() };
+        let r = grow(&roi, &model, Method::Variable, &opts, None).unwrap();
+        assert!(r.risk <= 0.05);
+        let along = thickness_along(&roi, &r.margin, Vector3::x());
+        let along_neg = thickness_along(&roi, &r.margin, -Vector3::x());
+        let across = thickness_along(&roi, &r.margin, Vector3::y());
+        let across_z = thickness_along(&roi, &r.margin, Vector3::z());
+        assert!((along - d).abs() <= 0.8, "thickness along x {along} vs {d}");
+        assert!((along_neg - d).abs() <= 0.8, "thickness along -x {along_neg} vs {d}");
+        assert!(across <= 0.8 && across_z <= 0.8, "thickness across {across}, {across_z}");
+    }
+
+    #[test]
+    fn anisotropic_error_gives_thicker_margin_along_noisy_axis_and_less_volume_than_uniform() {
+        let roi = ball_roi(5.0, 0.4, 9.0);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let (nx, nz) = (Normal::new(0.0, 0.3).unwrap(), Normal::new(0.0, 2.0).unwrap());
+        let ts: Vec<Vector3> = (0..1000).map(|_| Vector3::new(nx.sample(&mut rng), nx.sample(&mut rng), nz.sample(&mut rng))).collect();
+        let model = translations(&ts);
+        let opts = GrowOptions { alpha: 0.05, ..Default::default() };
+        let var = grow(&roi, &model, Method::Variable, &opts, None).unwrap();
+        let uni = grow(&roi, &model, Method::Uniform, &opts, None).unwrap();
+        assert!(var.risk <= 0.05 && uni.risk <= 0.05);
+        let tz = thickness_along(&roi, &var.margin, Vector3::z());
+        let tx = thickness_along(&roi, &var.margin, Vector3::x());
+        assert!(tz > tx + 1.5, "z thickness {tz} should exceed x thickness {tx}");
+        let (vv, vu) = (var.margin.iter().filter(|&&m| m != 0).count(), uni.margin.iter().filter(|&&m| m != 0).count());
+        assert!((vv as f64) < 0.8 * vu as f64, "variable {vv} voxels vs uniform {vu}");
+        // The uniform margin is (nearly) isotropic.
+        let ux = thickness_along(&roi, &uni.margin, Vector3::x());
+        let uz = thickness_along(&roi, &uni.margin, Vector3::z());
+        assert!((ux - uz).abs() <= 0.8, "uniform {ux} vs {uz}");
+    }
+
+    #[test]
+    fn fast_overall_risk_equals_brute_force() {
+        let roi = ball_roi(4.0, 0.4, 5.0);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let nrm = Normal::new(0.0, 1.0).unwrap();
+        let aff: Vec<[f64; 12]> = (0..300)
+            .map(|_| {
+                let rv = Vector3::new(nrm.sample(&mut rng), nrm.sample(&mut rng), nrm.sample(&mut rng)) * 0.02;
+                let t = Vector3::new(nrm.sample(&mut rng), nrm.sample(&mut rng), nrm.sample(&mut rng));
+                affine12(&crate::math::rigid_about(&Point3::new(3.0, 0.0, 0.0), &rv, &t))
+            })
+            .collect();
+        let model = RiskModel::new(aff, 0.01);
+        let (c, rad) = roi.bounding_ball();
+        let bounds = model.displacement_bounds(&c, rad);
+        let lookup: TumorLookup = roi.tumor_lookup();
+        for grow_by in [0.0, 0.8, 1.6, 2.4] {
+            let solid: Vec<u8> = roi.dist_mm.iter().map(|&d| (d <= grow_by) as u8).collect();
+            let shell = shell_of(&roi, &solid).unwrap();
+            let pts: Vec<Point3> = shell.iter().map(|&i| roi.geometry.world_of(i as usize)).collect();
+            for corners in [false, true] {
+                let fast = overall_hits(&roi, &model, &bounds, &shell, corners);
+                let brute = count_hits_brute_force(&model, &pts, &sample_offsets(corners, roi.spacing_mm), &lookup);
+                assert_eq!(fast, brute, "grow_by {grow_by}, corners {corners}");
+                if grow_by == 0.0 {
+                    assert!(brute > 100, "{brute}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn bad_parameters_are_rejected() {
+        let roi = ball_roi(3.0, 0.5, 3.0);
+        let model = translations(&[Vector3::new(1.0, 0.0, 0.0)]);
+        for alpha in [0.0, 1.0, -0.1, f64::NAN] {
+            let e = grow(&roi, &model, Method::Variable, &GrowOptions { alpha, ..Default::default() }, None).unwrap_err();
+            assert!(e.to_string().contains("alpha"), "{e}");
+        }
+        let empty = RiskModel::new(vec![], 0.01);
+        assert!(grow(&roi, &empty, Method::Variable, &GrowOptions::default(), None).is_err());
+    }
+
+    #[test]
+    fn roi_too_small_is_reported() {
+        let roi = ball_roi(3.0, 0.5, 1.5);
+        let model = translations(&[Vector3::new(5.0, 0.0, 0.0), Vector3::new(-5.0, 0.0, 0.0)]);
+        let e = grow(&roi, &model, Method::Uniform, &GrowOptions::default(), None).unwrap_err();
+        assert!(e.to_string().contains("roi_padding_mm"), "{e}");
+    }
+}

@@ -1,0 +1,177 @@
+//! The margin (paper II-C … II-E): the region-of-interest grid, distance fields, risk and
+//! the growth loop.
+
+pub mod edt;
+pub mod grow;
+pub mod risk;
+
+use kiddo::{ImmutableKdTree, SquaredEuclidean};
+
+use crate::error::{MarginError, VolumeError};
+use crate::math::{Matrix3, Point3, Vector3};
+use crate::volume::resample::{grid_covering, resample_nearest, world_bbox};
+use crate::volume::{Geometry, Mask};
+pub use grow::{grow, GrowOptions, GrowResult, IterationLog, Method};
+pub use risk::{NearestRule, RiskModel};
+
+/// The 26-neighbourhood offsets.
+pub fn neighbours26() -> [[i64; 3]; 26] {
+    let mut out = [[0i64; 3]; 26];
+    let mut n = 0;
+    for dz in -1..=1 {
+        for dy in -1..=1 {
+            for dx in -1..=1 {
+                if dx != 0 || dy != 0 || dz != 0 {
+                    out[n] = [dx, dy, dz];
+                    n += 1;
+                }
+            }
+        }
+    }
+    out
+}
+
+/// The isotropic, LPS-aligned working grid around the tumor with everything the growth
+/// needs precomputed: tumor and kidney masks, distance to the tumor and the nearest tumor
+/// voxel of every voxel, and the tumor boundary in a k-d tree.
+pub struct Roi {
+    pub geometry: Geometry,
+    pub spacing_mm: f64,
+    pub tumor: Vec<u8>,
+    /// Kidney tissue (tumor excluded).
+    pub kidney: Vec<u8>,
+    /// Euclidean distance (mm) from each voxel centre to the nearest tumor voxel centre.
+    pub dist_mm: Vec<f64>,
+    /// Linear index of that nearest tumor voxel.
+    pub nearest_tumor: Vec<u32>,
+    /// Tumor voxels with a 6-neighbour outside the tumor.
+    pub boundary_points: Vec<Point3>,
+    boundary_tree: ImmutableKdTree<f64, 3>,
+    pub padding_mm: f64,
+}
+
+impl Roi {
+    /// Resample `tumor` (and `kidney`) onto an isotropic grid of `spacing_mm` covering the
+    /// tumor plus `padding_mm` on every side.
+    pub fn new(tumor: &Mask, kidney: Option<&Mask>, spacing_mm: f64, padding_mm: f64) -> Result<Self, VolumeError> {
+        let (lo, hi) = world_bbox(tumor).ok_or_else(|| VolumeError::Geometry("tumor mask is empty".into()))?;
+        let pad = Vector3::repeat(padding_mm);
+        let g = grid_covering(lo - pad, hi + pad, spacing_mm)?;
+        let t = resample_nearest(tumor, &g);
+        if t.count() == 0 {
+            return Err(VolumeError::Geometry(format!("tumor vanished when resampled to {spacing_mm} mm")));
+        }
+        let k = match kidney {
+            Some(k) => {
+                let mut r = resample_nearest(k, &g);
+                for (v, &tv) in r.data.iter_mut().zip(&t.data) {
+                    if tv != 0 {
+                        *v = 0;
+                    }
+                }
+                r.data
+            }
+            None => vec![0; g.len()],
+        };
+        Ok(Self::from_grid(g, t.data, k, padding_mm))
+    }
+
+    /// Build from masks already on an isotropic axis-aligned grid.
+    pub fn from_grid(geometry: Geometry, tumor: Vec<u8>, kidney: Vec<u8>, padding_mm: f64) -> Self {
+        let spacing_mm = geometry.spacing_mm()[0];
+        let (d2, nearest_tumor) = edt::edt_with_features(&tumor, geometry.dims, geometry.spacing_mm());
+        let dist_mm = d2.iter().map(|d| d.sqrt()).collect();
+        let dims = geometry.dims;
+        let mut boundary_points = Vec::new();
+        for (idx, &t) in tumor.iter().enumerate() {
+            if t == 0 {
+                continue;
+            }
+            let [i, j, k] = geometry.unlinear(idx);
+            let mut edge = false;
+            for (a, c) in [i, j, k].iter().enumerate() {
+                if *c == 0 || *c + 1 == dims[a] {
+                    edge = true;
+                }
+            }
+            let outside = edge
+                || [[1i64, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]].iter().any(|o| {
+                    let n = geometry.linear((i as i64 + o[0]) as usize, (j as i64 + o[1]) as usize, (k as i64 + o[2]) as usize);
+                    tumor[n] == 0
+                });
+            if outside {
+                boundary_points.push(geometry.world_of(idx));
+            }
+        }
+        let arr: Vec<[f64; 3]> = boundary_points.iter().map(|p| [p.x, p.y, p.z]).collect();
+        let boundary_tree = ImmutableKdTree::new_from_slice(&arr);
+        Self { geometry, spacing_mm, tumor, kidney, dist_mm, nearest_tumor, boundary_points, boundary_tree, padding_mm }
+    }
+
+    pub fn voxel_volume_mm3(&self) -> f64 {
+        self.spacing_mm.powi(3)
+    }
+
+    pub fn tumor_lookup(&self) -> risk::TumorLookup<'_> {
+        risk::TumorLookup { origin: self.geometry.origin(), spacing_mm: self.spacing_mm, dims: self.geometry.dims, tumor: &self.tumor }
+    }
+
+    /// Centre and radius of a ball containing the whole grid.
+    pub fn bounding_ball(&self) -> (Point3, f64) {
+        let c = self.geometry.corner_points();
+        let centre = Point3::from((c[0].coords + c[7].coords) / 2.0);
+        (centre, (c[7] - c[0]).norm() / 2.0 + self.spacing_mm)
+    }
+
+    /// Is a voxel on the outer layer of the grid?
+    pub fn on_border(&self, idx: usize) -> bool {
+        let c = self.geometry.unlinear(idx);
+        (0..3).any(|a| c[a] == 0 || c[a] + 1 == self.geometry.dims[a])
+    }
+
+    /// Squared Mahalanobis distance of voxel `idx`'s mean true position to the tumor.
+    pub fn mahalanobis_d2(&self, model: &RiskModel, idx: usize, rule: NearestRule) -> f64 {
+        let x = self.geometry.world_of(idx);
+        let (mu, s, inv) = model.precision_at(&x);
+        let d2_to = |t: &Point3| {
+            let d = mu - t;
+            (d.transpose() * inv * d)[(0, 0)]
+        };
+        match rule {
+            NearestRule::Euclidean => {
+                let t = self.geometry.world_of(self.nearest_tumor[idx] as usize);
+                d2_to(&t)
+            }
+            NearestRule::Mahalanobis => {
+                let q = [mu.x, mu.y, mu.z];
+                let nn = self.boundary_tree.nearest_one::<SquaredEuclidean>(&q);
+                let upper = d2_to(&self.boundary_points[nn.item as usize]);
+                // d² ≥ |mu − t|² / λmax(Σ): only points within √(upper·λmax) can beat `upper`.
+                let lmax = max_eigenvalue(&s);
+                let r2 = upper * lmax * (1.0 + 1e-9);
+                let mut best = upper;
+                for c in self.boundary_tree.within_unsorted::<SquaredEuclidean>(&q, r2) {
+                    best = best.min(d2_to(&self.boundary_points[c.item as usize]));
+                }
+                best
+            }
+        }
+    }
+
+    /// Distance (mm) from a world point to the nearest tumor boundary voxel centre.
+    pub fn distance_to_tumor(&self, p: &Point3) -> f64 {
+        self.boundary_tree.nearest_one::<SquaredEuclidean>(&[p.x, p.y, p.z]).distance.sqrt()
+    }
+}
+
+fn max_eigenvalue(s: &Matrix3) -> f64 {
+    s.symmetric_eigenvalues().max()
+}
+
+/// Check inputs common to growth.
+pub fn validate_alpha(alpha: f64) -> Result<(), MarginError> {
+    if !(alpha > 0.0 && alpha < 1.0) {
+        return Err(MarginError::Invalid(format!("risk tolerance alpha = {alpha} must be in (0, 1)")));
+    }
+    Ok(())
+}

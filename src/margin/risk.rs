@@ -1,0 +1,307 @@
+//! Risk under the ensemble.
+//!
+//! * **Overall positive-margin risk (II-C)**: the fraction of members under which any voxel
+//!   of the analysed shell truly lies inside the tumor.
+//! * **Point risk (II-D)**: the covariance Σ(p) of a voxel's true positions over the ensemble,
+//!   in closed form from the ensemble's first and second moments, and the Mahalanobis distance
+//!   from its mean position to the tumor; point risk = 1 − F_χ²₃(d²).
+
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use statrs::distribution::{ChiSquared, ContinuousCDF};
+
+use crate::math::{Matrix3, Point3, Vector3};
+
+type M12 = nalgebra::SMatrix<f64, 12, 12>;
+type V12 = nalgebra::SVector<f64, 12>;
+
+/// Which tumor point a voxel's Mahalanobis distance is measured to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum NearestRule {
+    /// The Euclidean-nearest tumor voxel (the paper's rule).
+    Euclidean,
+    /// The tumor boundary voxel with the smallest Mahalanobis distance.
+    Mahalanobis,
+}
+
+/// The ensemble as 3×4 affines A_i = E_i⁻¹ (true position of a displayed point), with the
+/// moments that make per-voxel statistics O(1).
+pub struct RiskModel {
+    pub affines: Vec<[f64; 12]>,
+    mean: V12,
+    /// Sample covariance (1/(N−1)) of the 12 affine entries.
+    cov: M12,
+    /// Variance added to every axis (voxel quantisation, h²/12), mm².
+    pub regularisation_mm2: f64,
+}
+
+#[inline]
+pub fn apply(a: &[f64; 12], p: &Point3) -> Point3 {
+    Point3::new(
+        a[0] * p.x + a[1] * p.y + a[2] * p.z + a[3],
+        a[4] * p.x + a[5] * p.y + a[6] * p.z + a[7],
+        a[8] * p.x + a[9] * p.y + a[10] * p.z + a[11],
+    )
+}
+
+impl RiskModel {
+    pub fn new(affines: Vec<[f64; 12]>, regularisation_mm2: f64) -> Self {
+        let n = affines.len().max(1) as f64;
+        let mut mean = V12::zeros();
+        for a in &affines {
+            mean += V12::from_row_slice(a);
+        }
+        mean /= n;
+        // Two-pass (centred) second moments: numerically stable.
+        let mut cov = M12::zeros();
+        for a in &affines {
+            let d = V12::from_row_slice(a) - mean;
+            cov.ger(1.0, &d, &d, 1.0);
+        }
+        cov /= (affines.len().max(2) - 1) as f64;
+        Self { affines, mean, cov, regularisation_mm2 }
+    }
+
+    pub fn len(&self) -> usize {
+        self.affines.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.affines.is_empty()
+    }
+
+    /// Mean true position and its covariance (without regularisation) of the displayed
+    /// point `p`, in closed form: μ = Ā q, Σ_ab = Σ_kl q_k q_l Cov(A_ak, A_bl), q = [p; 1].
+    pub fn position_stats(&self, p: &Point3) -> (Point3, Matrix3) {
+        let q = [p.x, p.y, p.z, 1.0];
+        let mut mu = [0.0; 3];
+        for a in 0..3 {
+            for k in 0..4 {
+                mu[a] += self.mean[a * 4 + k] * q[k];
+            }
+        }
+        let mut s = Matrix3::zeros();
+        for a in 0..3 {
+            for b in a..3 {
+                let mut acc = 0.0;
+                for k in 0..4 {
+                    let mut inner = 0.0;
+                    for l in 0..4 {
+                        inner += self.cov[(a * 4 + k, b * 4 + l)] * q[l];
+                    }
+                    acc += q[k] * inner;
+                }
+                s[(a, b)] = acc;
+                s[(b, a)] = acc;
+            }
+        }
+        (Point3::new(mu[0], mu[1], mu[2]), s)
+    }
+
+    /// Reference: the same statistics by looping over every member (O(Nr)).
+    pub fn position_stats_brute_force(&self, p: &Point3) -> (Point3, Matrix3) {
+        let n = self.affines.len() as f64;
+        let pts: Vec<Point3> = self.affines.iter().map(|a| apply(a, p)).collect();
+        let mean = pts.iter().fold(Vector3::zeros(), |acc, x| acc + x.coords) / n;
+        let mut s = Matrix3::zeros();
+        for x in &pts {
+            let d = x.coords - mean;
+            s += d * d.transpose();
+        }
+        (Point3::from(mean), s / (n - 1.0))
+    }
+
+    /// Regularised covariance and its inverse.
+    pub fn precision_at(&self, p: &Point3) -> (Point3, Matrix3, Matrix3) {
+        let (mu, mut s) = self.position_stats(p);
+        for a in 0..3 {
+            s[(a, a)] += self.regularisation_mm2;
+        }
+        let inv = s.try_inverse().unwrap_or_else(|| Matrix3::identity() / self.regularisation_mm2.max(1e-12));
+        (mu, s, inv)
+    }
+
+    /// Upper bound, per member, of how far any point within `radius` of `center` moves:
+    /// |A x − x| ≤ |R − I|₂ · radius + |A c − c|, with |R − I|₂ = 2 sin(θ/2).
+    pub fn displacement_bounds(&self, center: &Point3, radius: f64) -> Vec<f64> {
+        self.affines
+            .iter()
+            .map(|a| {
+                let tr = a[0] + a[5] + a[10];
+                let cos = ((tr - 1.0) / 2.0).clamp(-1.0, 1.0);
+                let theta = cos.acos();
+                let rot = 2.0 * (theta / 2.0).sin();
+                rot * radius + (apply(a, center) - center).norm()
+            })
+            .collect()
+    }
+}
+
+/// 1 − F_χ²₃(d²): the point risk for a squared Mahalanobis distance.
+pub fn point_risk(d2: f64) -> f64 {
+    match ChiSquared::new(3.0) {
+        Ok(c) => c.sf(d2.max(0.0)),
+        Err(_) => f64::NAN,
+    }
+}
+
+/// Wilson score interval upper bound (95 %, z = 1.96) for `k` hits in `n` trials.
+pub fn wilson_upper(k: usize, n: usize) -> f64 {
+    if n == 0 {
+        return 1.0;
+    }
+    let z = 1.959_963_984_540_054_f64;
+    let n_f = n as f64;
+    let p = k as f64 / n_f;
+    let z2 = z * z;
+    let centre = p + z2 / (2.0 * n_f);
+    let half = z * (p * (1.0 - p) / n_f + z2 / (4.0 * n_f * n_f)).sqrt();
+    ((centre + half) / (1.0 + z2 / n_f)).min(1.0)
+}
+
+/// Tumor membership on an axis-aligned isotropic grid (nearest-voxel test).
+pub struct TumorLookup<'a> {
+    pub origin: Point3,
+    pub spacing_mm: f64,
+    pub dims: [usize; 3],
+    pub tumor: &'a [u8],
+}
+
+impl TumorLookup<'_> {
+    #[inline]
+    pub fn contains(&self, y: &Point3) -> bool {
+        let inv = 1.0 / self.spacing_mm;
+        let fi = ((y.x - self.origin.x) * inv).round();
+        let fj = ((y.y - self.origin.y) * inv).round();
+        let fk = ((y.z - self.origin.z) * inv).round();
+        if fi < 0.0 || fj < 0.0 || fk < 0.0 {
+            return false;
+        }
+        let (i, j, k) = (fi as usize, fj as usize, fk as usize);
+        if i >= self.dims[0] || j >= self.dims[1] || k >= self.dims[2] {
+            return false;
+        }
+        self.tumor[i + self.dims[0] * (j + self.dims[1] * k)] != 0
+    }
+}
+
+/// Sample offsets of a voxel: its centre, or its 8 corners (the paper's Fig. 2 samples the
+/// voxel surface).
+pub fn sample_offsets(corners: bool, spacing_mm: f64) -> Vec<Vector3> {
+    if !corners {
+        return vec![Vector3::zeros()];
+    }
+    let h = spacing_mm / 2.0;
+    let mut v = Vec::with_capacity(8);
+    for &x in &[-h, h] {
+        for &y in &[-h, h] {
+            for &z in &[-h, h] {
+                v.push(Vector3::new(x, y, z));
+            }
+        }
+    }
+    v
+}
+
+/// Does member `a` put any of the shell points (sorted by distance to the tumor ascending,
+/// `(distance_mm, world point)`) inside the tumor? Returns the position (in `shell_sorted`)
+/// of the first point that lands inside. Points farther than `reach` cannot.
+#[inline]
+pub fn member_hits(a: &[f64; 12], shell_sorted: &[(f64, Point3)], reach: f64, offsets: &[Vector3], tumor: &TumorLookup) -> Option<usize> {
+    for (pos, (d, x)) in shell_sorted.iter().enumerate() {
+        if *d > reach {
+            return None;
+        }
+        for o in offsets {
+            if tumor.contains(&apply(a, &(x + o))) {
+                return Some(pos);
+            }
+        }
+    }
+    None
+}
+
+/// Members under which the shell touches the tumor (the fast path: sorted shell, per-member
+/// reach bound, early exit on the first hit). Returns the count and, for each hitting member,
+/// the position in `shell_sorted` of its first hit.
+pub fn count_hits(model: &RiskModel, bounds: &[f64], slack_mm: f64, shell_sorted: &[(f64, Point3)], offsets: &[Vector3], tumor: &TumorLookup) -> (usize, Vec<usize>) {
+    let first: Vec<usize> = model
+        .affines
+        .par_iter()
+        .zip(bounds.par_iter())
+        .filter_map(|(a, b)| member_hits(a, shell_sorted, *b + slack_mm, offsets, tumor))
+        .collect();
+    (first.len(), first)
+}
+
+/// Reference path: every shell point under every member, no bounds.
+pub fn count_hits_brute_force(model: &RiskModel, shell: &[Point3], offsets: &[Vector3], tumor: &TumorLookup) -> usize {
+    model
+        .affines
+        .iter()
+        .filter(|a| shell.iter().any(|x| offsets.iter().any(|o| tumor.contains(&apply(a, &(x + o))))))
+        .count()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::math::{rigid_about, Iso3};
+    use crate::registration::ensemble::affine12;
+    use rand::{Rng, SeedableRng};
+
+    fn random_affines(n: usize, seed: u64) -> Vec<[f64; 12]> {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        (0..n)
+            .map(|_| {
+                let rv = Vector3::new(rng.random::<f64>() - 0.5, rng.random::<f64>() - 0.5, rng.random::<f64>() - 0.5) * 0.05;
+                let t = Vector3::new(rng.random::<f64>() - 0.5, rng.random::<f64>() - 0.5, 3.0 * (rng.random::<f64>() - 0.5));
+                let iso: Iso3 = rigid_about(&Point3::new(10.0, -20.0, 30.0), &rv, &t);
+                affine12(&iso)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn closed_form_covariance_equals_sample_covariance() {
+        let m = RiskModel::new(random_affines(3000, 1), 0.0);
+        for p in [Point3::new(0.0, 0.0, 0.0), Point3::new(40.0, -60.0, 120.0), Point3::new(-130.0, 20.0, 300.0)] {
+            let (mu, s) = m.position_stats(&p);
+            let (mu_b, s_b) = m.position_stats_brute_force(&p);
+            assert!((mu - mu_b).norm() <= 1e-9 * mu_b.coords.norm().max(1.0));
+            let rel = (s - s_b).abs().max() / s_b.abs().max();
+            assert!(rel < 1e-9, "relative difference {rel}");
+        }
+    }
+
+    #[test]
+    fn wilson_bound_brackets_the_estimate() {
+        assert!(wilson_upper(0, 1000) > 0.0 && wilson_upper(0, 1000) < 0.004);
+        let u = wilson_upper(10, 1000);
+        assert!(u > 0.01 && u < 0.02, "{u}");
+        assert_eq!(wilson_upper(5, 0), 1.0);
+    }
+
+    #[test]
+    fn chi_square_point_risk() {
+        // F_χ²₃(7.815) = 0.95
+        assert!((point_risk(7.814_727_903) - 0.05).abs() < 1e-6);
+        assert!((point_risk(0.0) - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn displacement_bound_holds() {
+        let m = RiskModel::new(random_affines(500, 2), 0.0);
+        let c = Point3::new(0.0, 0.0, 0.0);
+        let b = m.displacement_bounds(&c, 50.0);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        for _ in 0..200 {
+            let dir = Vector3::new(rng.random::<f64>() - 0.5, rng.random::<f64>() - 0.5, rng.random::<f64>() - 0.5).normalize();
+            let x = c + dir * 50.0 * rng.random::<f64>();
+            for (a, bound) in m.affines.iter().zip(&b) {
+                assert!((apply(a, &x) - x).norm() <= bound + 1e-9);
+            }
+        }
+    }
+}
