@@ -8,11 +8,16 @@
 //! (II-C) and point risk (II-D) → margin growth (II-E) → outputs. See [`pipeline`] for the
 //! entry point and `ARCHITECTURE.md` for the module map.
 
+pub mod app;
+pub mod config;
 pub mod error;
 pub mod margin;
 pub mod math;
 pub mod mesh;
+pub mod phantom;
+pub mod pipeline;
 pub mod registration;
+pub mod report;
 pub mod volume;
 
 pub use error::{Error, Result};

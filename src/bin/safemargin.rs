@@ -1,1 +1,420 @@
-fn main(){}
+//! `safemargin` command-line tool: parses arguments, sets up logging and progress bars,
+//! builds the checked configuration and calls the library (`safemargin::app`).
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Args, Parser, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
+use safemargin::app;
+use safemargin::config::{Config, Methods, Preset};
+use safemargin::margin::grow::Method;
+use safemargin::margin::NearestRule;
+use safemargin::phantom::{SwabOptions, TumorPlacement, TumorShape, DEFAULT_EXPOSED_DIRECTION};
+use safemargin::pipeline::Progress;
+use safemargin::registration::IcpMetric;
+use safemargin::volume::seg::SegmentSelector;
+
+#[derive(Parser)]
+#[command(name = "safemargin", version, about = "Registration-aware safety margins around kidney tumors for robot-assisted partial nephrectomy")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Built-in phantom end to end; prints the variable vs uniform comparison.
+    Demo {
+        #[arg(long, default_value = "safemargin-demo")]
+        out: PathBuf,
+        #[command(flatten)]
+        common: Common,
+    },
+    /// Segmentation + swab + initial guess → margin, meshes, report.
+    Plan {
+        /// Segmentation: .seg.nrrd, labelmap .nrrd, .nii or .nii.gz.
+        #[arg(long)]
+        segmentation: PathBuf,
+        /// Kidney segment: name (case-insensitive) or label value.
+        #[arg(long, default_value = "kidney")]
+        kidney_segment: String,
+        /// Tumor segment: name or label value.
+        #[arg(long, default_value = "tumor")]
+        tumor_segment: String,
+        /// Take the tumor from this second file.
+        #[arg(long)]
+        tumor_file: Option<PathBuf>,
+        /// Use this kidney surface (STL, image LPS mm) instead of extracting it.
+        #[arg(long)]
+        surface: Option<PathBuf>,
+        /// Swab points, robot frame, CSV with header x,y,z (mm).
+        #[arg(long)]
+        swab: PathBuf,
+        /// Initial guess of image_from_robot (JSON matrix / translation+quaternion, or text).
+        #[arg(long)]
+        guess: PathBuf,
+        /// Ground-truth image_from_robot, when known (simulations): reported, not used.
+        #[arg(long)]
+        truth: Option<PathBuf>,
+        #[arg(long)]
+        out: PathBuf,
+        #[command(flatten)]
+        common: Common,
+    },
+    /// Generate a phantom case (procedural kidney or tumor implanted into a given kidney) and
+    /// a simulated swab with its ground truth.
+    Phantom {
+        #[arg(long)]
+        out: PathBuf,
+        /// Implant the tumor into this kidney segmentation instead of generating a kidney.
+        #[arg(long)]
+        kidney_from: Option<PathBuf>,
+        #[arg(long, default_value = "kidney")]
+        kidney_segment: String,
+        #[arg(long, value_enum, default_value = "ellipsoid")]
+        tumor_shape: ShapeArg,
+        /// Tumor diameter (mm); for an ellipsoid, up to three values.
+        #[arg(long, num_args = 1..=3, default_values_t = [25.0])]
+        tumor_diameter: Vec<f64>,
+        /// Irregular tumors: radius variation (fraction).
+        #[arg(long, default_value_t = 0.15)]
+        roughness: f64,
+        /// Depth of the tumor centre below the kidney surface (mm).
+        #[arg(long, default_value_t = 5.0, allow_hyphen_values = true)]
+        tumor_depth: f64,
+        #[arg(long, default_value_t = 553)]
+        swab_points: usize,
+        #[arg(long, default_value_t = 1.0)]
+        swab_noise: f64,
+        #[arg(long, default_value_t = 0.5)]
+        coverage: f64,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        #[arg(long)]
+        overwrite: bool,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Risk of an existing margin under another ensemble.
+    Check {
+        run_dir: PathBuf,
+        #[arg(long)]
+        ensemble: PathBuf,
+        #[arg(long, value_enum, default_value = "variable")]
+        method: MethodArg,
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum ShapeArg {
+    Ellipsoid,
+    Irregular,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum MethodArg {
+    Variable,
+    Uniform,
+    Both,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum MetricArg {
+    PointToPoint,
+    PointToPlane,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum RuleArg {
+    Euclidean,
+    Mahalanobis,
+}
+
+/// Options shared by `demo` and `plan`; each overrides the config file.
+#[derive(Args)]
+struct Common {
+    /// YAML configuration (any subset of keys; see config/).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    #[arg(long, value_enum, default_value = "default")]
+    preset: Preset,
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Number of registrations Nr.
+    #[arg(long)]
+    nr: Option<usize>,
+    /// Risk tolerance α.
+    #[arg(long)]
+    alpha: Option<f64>,
+    /// Measurement noise σ of the ensemble (mm).
+    #[arg(long)]
+    sigma: Option<f64>,
+    /// Working grid spacing (mm).
+    #[arg(long)]
+    spacing: Option<f64>,
+    #[arg(long, value_enum)]
+    metric: Option<MetricArg>,
+    #[arg(long, value_enum)]
+    rule: Option<RuleArg>,
+    #[arg(long, value_enum)]
+    methods: Option<MethodArg>,
+    #[arg(long)]
+    stop_on_upper_bound: bool,
+    #[arg(long)]
+    corners: bool,
+    #[arg(long)]
+    exclude_wrong_fits: bool,
+    #[arg(long)]
+    bootstrap: bool,
+    /// Replace an existing output directory.
+    #[arg(long)]
+    overwrite: bool,
+    /// No progress bars, warnings only.
+    #[arg(long)]
+    quiet: bool,
+    /// Print a JSON summary on stdout.
+    #[arg(long)]
+    json: bool,
+}
+
+impl Common {
+    fn config(&self) -> anyhow::Result<Config> {
+        let mut c = app::load_config(self.preset, self.config.as_deref())?;
+        if let Some(v) = self.seed {
+            c.seed = v;
+        }
+        if let Some(v) = self.nr {
+            c.ensemble.n_registrations = v;
+        }
+        if let Some(v) = self.alpha {
+            c.margin.alpha = v;
+        }
+        if let Some(v) = self.sigma {
+            c.ensemble.noise_sd_mm = v;
+        }
+        if let Some(v) = self.spacing {
+            c.grid.spacing_mm = v;
+        }
+        if let Some(m) = self.metric {
+            c.registration.icp.metric = match m {
+                MetricArg::PointToPoint => IcpMetric::PointToPoint,
+                MetricArg::PointToPlane => IcpMetric::PointToPlane,
+            };
+        }
+        if let Some(r) = self.rule {
+            c.margin.nearest_rule = match r {
+                RuleArg::Euclidean => NearestRule::Euclidean,
+                RuleArg::Mahalanobis => NearestRule::Mahalanobis,
+            };
+        }
+        if let Some(m) = self.methods {
+            c.margin.methods = match m {
+                MethodArg::Variable => Methods::Variable,
+                MethodArg::Uniform => Methods::Uniform,
+                MethodArg::Both => Methods::Both,
+            };
+        }
+        c.margin.stop_on_upper_bound |= self.stop_on_upper_bound;
+        c.margin.corners |= self.corners;
+        c.margin.exclude_wrong_fits |= self.exclude_wrong_fits;
+        c.ensemble.bootstrap |= self.bootstrap;
+        c.validate()?;
+        Ok(c)
+    }
+}
+
+/// indicatif bars: one for the ensemble, a spinner showing the risk during growth.
+struct Bars {
+    bar: std::sync::Mutex<Option<ProgressBar>>,
+    hidden: bool,
+}
+
+impl Progress for Bars {
+    fn phase(&self, name: &str, total: u64) {
+        if self.hidden {
+            return;
+        }
+        let pb = if total > 0 {
+            let pb = ProgressBar::new(total);
+            pb.set_style(ProgressStyle::with_template("{prefix:>16} [{bar:40}] {pos}/{len} {per_sec} eta {eta}").unwrap_or_else(|_| ProgressStyle::default_bar()).progress_chars("=> "));
+            pb
+        } else {
+            let pb = ProgressBar::new_spinner();
+            pb.set_style(ProgressStyle::with_template("{prefix:>16} {spinner} {msg}").unwrap_or_else(|_| ProgressStyle::default_spinner()));
+            pb
+        };
+        pb.set_prefix(name.to_string());
+        if let Ok(mut b) = self.bar.lock() {
+            *b = Some(pb);
+        }
+    }
+    fn tick(&self) {
+        if let Ok(b) = self.bar.lock() {
+            if let Some(pb) = b.as_ref() {
+                pb.inc(1);
+            }
+        }
+    }
+    fn growth(&self, _m: Method, risk: f64) {
+        if let Ok(b) = self.bar.lock() {
+            if let Some(pb) = b.as_ref() {
+                pb.set_message(format!("risk {risk:.4}"));
+                pb.tick();
+            }
+        }
+    }
+    fn done(&self) {
+        if let Ok(mut b) = self.bar.lock() {
+            if let Some(pb) = b.take() {
+                pb.finish();
+            }
+        }
+    }
+}
+
+fn init_logging(quiet: bool) {
+    let default = if quiet { "warn" } else { "info" };
+    let filter = tracing_subscriber::EnvFilter::try_from_env("SAFEMARGIN_LOG").unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
+    let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_target(false).try_init();
+}
+
+fn print_run(s: &app::RunSummary, json: bool, quiet: bool) -> anyhow::Result<()> {
+    if json {
+        println!("{}", serde_json::to_string_pretty(s)?);
+        return Ok(());
+    }
+    let r = &s.registration;
+    println!(
+        "registration: {} to {} target points, nominal RMSE {:.2} mm ({} iterations, start {} of {}); ensemble of {} ({} converged, {} wrong fits), error at tumor {:.2} mm RMS, R² on start offset {:.2}",
+        r.metric, r.target_points, r.nominal_rmse_mm, r.nominal_iterations, r.best_start, r.starts_tried, r.members, r.members_converged, r.wrong_fits, r.error_rms_at_tumor_mm, r.r2_error_on_perturbation
+    );
+    if let Some(t) = r.true_error_at_tumor_mm {
+        println!("ground truth: the nominal registration is off by {t:.2} mm at the tumor centre");
+    }
+    println!();
+    print!("{}", s.table);
+    for n in &s.notes {
+        println!("note: {n}");
+    }
+    if !quiet {
+        println!(
+            "\ntimings: nominal {:.2} s, ensemble {:.2} s, distance fields {:.2} s, growth {}",
+            s.timings.nominal_registration_s,
+            s.timings.ensemble_s,
+            s.timings.distance_fields_s,
+            s.timings.growth_s.iter().map(|(m, t)| format!("{m} {t:.2} s")).collect::<Vec<_>>().join(", ")
+        );
+    }
+    println!("outputs: {}", s.out_dir.display());
+    Ok(())
+}
+
+fn run(cli: Cli) -> anyhow::Result<()> {
+    let command_line = std::env::args().collect::<Vec<_>>().join(" ");
+    match cli.command {
+        Command::Demo { out, common } => {
+            init_logging(common.quiet || common.json);
+            let config = common.config()?;
+            let bars = Bars { bar: Default::default(), hidden: common.quiet || common.json };
+            let s = app::demo(config, &out, common.overwrite, &bars, &command_line)?;
+            print_run(&s, common.json, common.quiet)
+        }
+        Command::Plan { segmentation, kidney_segment, tumor_segment, tumor_file, surface, swab, guess, truth, out, common } => {
+            init_logging(common.quiet || common.json);
+            let config = common.config()?;
+            let bars = Bars { bar: Default::default(), hidden: common.quiet || common.json };
+            let inputs = app::PlanInputs {
+                segmentation: &segmentation,
+                kidney_segment: SegmentSelector::parse(&kidney_segment),
+                tumor_file: tumor_file.as_deref(),
+                tumor_segment: SegmentSelector::parse(&tumor_segment),
+                surface_stl: surface.as_deref(),
+                swab_csv: &swab,
+                guess: &guess,
+                truth: truth.as_deref(),
+            };
+            let s = app::plan(&inputs, config, &out, common.overwrite, &bars, &command_line)?;
+            print_run(&s, common.json, common.quiet)
+        }
+        Command::Phantom { out, kidney_from, kidney_segment, tumor_shape, tumor_diameter, roughness, tumor_depth, swab_points, swab_noise, coverage, seed, overwrite, json } => {
+            init_logging(json);
+            let shape = match tumor_shape {
+                ShapeArg::Ellipsoid => {
+                    let d = match tumor_diameter.as_slice() {
+                        [a] => [*a; 3],
+                        [a, b] => [*a, *b, *b],
+                        [a, b, c] => [*a, *b, *c],
+                        _ => anyhow::bail!("--tumor-diameter takes 1 to 3 values"),
+                    };
+                    TumorShape::Ellipsoid { diameters_mm: d }
+                }
+                ShapeArg::Irregular => TumorShape::Irregular { diameter_mm: tumor_diameter[0], roughness },
+            };
+            if !tumor_diameter.iter().all(|d| *d > 0.0 && d.is_finite()) {
+                anyhow::bail!("--tumor-diameter must be positive");
+            }
+            let inputs = app::PhantomInputs {
+                kidney_from: kidney_from.as_deref().map(|p| (p, SegmentSelector::parse(&kidney_segment))),
+                placement: TumorPlacement { shape, depth_mm: tumor_depth, site_direction: DEFAULT_EXPOSED_DIRECTION },
+                swab: SwabOptions { n_points: swab_points, noise_sd_mm: swab_noise, coverage, ..Default::default() },
+                seed,
+                smoothing: Config::default().surface.smoothing_iterations,
+            };
+            let s = app::phantom(&inputs, &out, overwrite)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&s)?);
+            } else {
+                println!(
+                    "phantom written to {}: tumor {:.2} cm³, {} swab points over {:.0} of {:.0} mm² exposed surface ({})",
+                    s.out_dir.display(),
+                    s.tumor_volume_cm3,
+                    s.swab_points,
+                    s.patch_area_mm2,
+                    s.exposed_area_mm2,
+                    s.files.join(", ")
+                );
+            }
+            Ok(())
+        }
+        Command::Check { run_dir, ensemble, method, json } => {
+            init_logging(json);
+            let seg = match method {
+                MethodArg::Uniform => "uniform margin",
+                _ => "margin",
+            };
+            let s = app::check(&run_dir, &ensemble, seg, None)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&s)?);
+            } else {
+                println!(
+                    "risk of '{}' in {} under {} ({} members): {:.4} (Wilson 95 % upper {:.4}){}",
+                    s.segment,
+                    s.run_dir.display(),
+                    s.ensemble.display(),
+                    s.members,
+                    s.risk,
+                    s.risk_upper_95,
+                    s.alpha.map(|a| format!("; tolerance α = {a}")).unwrap_or_default()
+                );
+            }
+            Ok(())
+        }
+    }
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match run(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            for cause in e.chain().skip(1) {
+                eprintln!("  caused by: {cause}");
+            }
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -126,22 +126,14 @@ pub fn overall_hits(roi: &Roi, model: &RiskModel, bounds: &[f64], shell: &[u32],
 /// Members used to estimate which shell voxels are at risk (see [`TransferBase::AtRisk`]).
 pub const AT_RISK_SAMPLE: usize = 1024;
 
-/// Shell voxels that land inside the tumor under at least one of the first
-/// [`AT_RISK_SAMPLE`] members.
-fn at_risk_voxels(roi: &Roi, model: &RiskModel, bounds: &[f64], shell: &[u32], corners: bool) -> Vec<u32> {
-    let offsets = sample_offsets(corners, roi.spacing_mm);
+/// Does the voxel land inside the tumor under at least one of the first
+/// [`AT_RISK_SAMPLE`] members? A property of the voxel alone, computed once.
+fn voxel_at_risk(roi: &Roi, model: &RiskModel, bounds: &[f64], v: u32, offsets: &[crate::math::Vector3], slack: f64) -> bool {
     let tumor = roi.tumor_lookup();
-    let slack = reach_slack(roi, corners);
+    let x = roi.geometry.world_of(v as usize);
+    let d = roi.dist_mm[v as usize];
     let m = model.len().min(AT_RISK_SAMPLE);
-    shell
-        .par_iter()
-        .copied()
-        .filter(|&v| {
-            let x = roi.geometry.world_of(v as usize);
-            let d = roi.dist_mm[v as usize];
-            (0..m).any(|i| d <= bounds[i] + slack && offsets.iter().any(|o| tumor.contains(&crate::margin::risk::apply(&model.affines[i], &(x + o)))))
-        })
-        .collect()
+    (0..m).any(|i| d <= bounds[i] + slack && offsets.iter().any(|o| tumor.contains(&crate::margin::risk::apply(&model.affines[i], &(x + o)))))
 }
 
 /// Initial analysed shell: voxels 26-adjacent to `solid` (tumor ∪ margin) and not in it.
@@ -169,7 +161,20 @@ pub fn shell_of(roi: &Roi, solid: &[u8]) -> Result<Vec<u32>, MarginError> {
     Ok(out)
 }
 
+/// A shell voxel with its ranking key.
+#[derive(Clone, Copy)]
+struct Entry {
+    key: f64,
+    idx: u32,
+    at_risk: bool,
+}
+
 /// Grow a margin by `method` until the overall risk under `model` is at most α.
+///
+/// The overall risk is evaluated incrementally and exactly: a member that hit a shell voxel
+/// still hits while that voxel stays in the shell; a member that hit nothing can only hit
+/// the voxels added since; only members whose hit voxel moved into the margin rescan the
+/// whole shell (sorted by distance to the tumor, stopping at the member's reach).
 pub fn grow(roi: &Roi, model: &RiskModel, method: Method, opts: &GrowOptions, progress: Option<&(dyn Fn(f64) + Sync)>) -> Result<GrowResult, MarginError> {
     super::validate_alpha(opts.alpha)?;
     if model.is_empty() {
@@ -182,77 +187,100 @@ pub fn grow(roi: &Roi, model: &RiskModel, method: Method, opts: &GrowOptions, pr
     let n = model.len();
     let (centre, radius) = roi.bounding_ball();
     let bounds = model.displacement_bounds(&centre, radius);
-    let key = |idx: u32| -> f64 {
-        match method {
+    let slack = reach_slack(roi, opts.corners);
+    let offsets = sample_offsets(opts.corners, roi.spacing_mm);
+    let lookup = roi.tumor_lookup();
+    let need_at_risk = opts.transfer_base == TransferBase::AtRisk;
+    let entry = |idx: u32| -> Entry {
+        let key = match method {
             Method::Variable => roi.mahalanobis_d2(model, idx as usize, opts.nearest_rule),
             Method::Uniform => roi.dist_mm[idx as usize],
-        }
+        };
+        let at_risk = need_at_risk && voxel_at_risk(roi, model, &bounds, idx, &offsets, slack);
+        Entry { key, idx, at_risk }
     };
+    let by_distance = |v: &[u32]| -> Vec<(f64, Point3, u32)> {
+        let mut s: Vec<(f64, Point3, u32)> = v.iter().map(|&i| (roi.dist_mm[i as usize], roi.geometry.world_of(i as usize), i)).collect();
+        s.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.2.cmp(&b.2)));
+        s
+    };
+    let scan = |a: &[f64; 12], bound: f64, sorted: &[(f64, Point3, u32)]| -> Option<u32> {
+        let reach = bound + slack;
+        for (d, x, i) in sorted {
+            if *d > reach {
+                return None;
+            }
+            if offsets.iter().any(|o| lookup.contains(&crate::margin::risk::apply(a, &(x + o)))) {
+                return Some(*i);
+            }
+        }
+        None
+    };
+
     let mut state: Vec<u8> = roi.tumor.iter().map(|&t| if t != 0 { TUMOR } else { FREE }).collect();
     let shell0 = shell_of(roi, &roi.tumor)?;
     for &s in &shell0 {
         state[s as usize] = SHELL;
     }
-    let keys0: Vec<f64> = shell0.par_iter().map(|&i| key(i)).collect();
-    let mut shell: Vec<(f64, u32)> = keys0.into_iter().zip(shell0).collect();
+    let mut shell: Vec<Entry> = shell0.par_iter().map(|&i| entry(i)).collect();
+    let mut fresh: Vec<u32> = shell0;
+    let mut member_hit: Vec<Option<u32>> = vec![None; n];
     let mut margin_voxels = 0usize;
     let mut log = Vec::new();
     let nb = neighbours26();
     let mut iteration = 0usize;
     loop {
-        let idx: Vec<u32> = shell.iter().map(|s| s.1).collect();
-        let (hits, first_hits) = overall_hits_detail(roi, model, &bounds, &idx, opts.corners);
+        // II-C: overall risk, incrementally.
+        let fresh_sorted = by_distance(&fresh);
+        let needs_rescan = member_hit.iter().any(|h| matches!(h, Some(v) if state[*v as usize] != SHELL));
+        let full_sorted = if needs_rescan { by_distance(&shell.iter().map(|e| e.idx).collect::<Vec<_>>()) } else { Vec::new() };
+        member_hit.par_iter_mut().enumerate().for_each(|(i, h)| match *h {
+            Some(v) if state[v as usize] == SHELL => {}
+            Some(_) => *h = scan(&model.affines[i], bounds[i], &full_sorted),
+            None => *h = scan(&model.affines[i], bounds[i], &fresh_sorted),
+        });
+        let hits = member_hit.iter().filter(|h| h.is_some()).count();
         let risk = hits as f64 / n as f64;
         let upper = wilson_upper(hits, n);
-        let mut entry = IterationLog { iteration, shell_voxels: shell.len(), margin_voxels, risk, risk_upper: upper, moved: 0 };
+        let mut row = IterationLog { iteration, shell_voxels: shell.len(), margin_voxels, risk, risk_upper: upper, moved: 0 };
         if let Some(p) = progress {
             p(risk);
         }
         let done = if opts.stop_on_upper_bound { upper <= opts.alpha } else { risk <= opts.alpha };
         if done {
-            log.push(entry);
+            log.push(row);
             let margin: Vec<u8> = state.iter().map(|&s| (s == MARGIN) as u8).collect();
+            let idx: Vec<u32> = shell.iter().map(|e| e.idx).collect();
             let shell_mahalanobis = idx.par_iter().map(|&i| roi.mahalanobis_d2(model, i as usize, opts.nearest_rule).sqrt()).collect();
-            return Ok(GrowResult {
-                method,
-                margin,
-                shell: idx,
-                log,
-                hits,
-                n_members: n,
-                risk,
-                risk_upper: upper,
-                shell_mahalanobis,
-                seconds: start.elapsed().as_secs_f64(),
-            });
+            return Ok(GrowResult { method, margin, shell: idx, log, hits, n_members: n, risk, risk_upper: upper, shell_mahalanobis, seconds: start.elapsed().as_secs_f64() });
         }
         if iteration >= opts.max_iterations {
             return Err(MarginError::NoConvergence { iterations: iteration, risk, alpha: opts.alpha });
         }
+        // II-E: move the riskiest voxels (II-D ranking).
+        let hit_set: std::collections::HashSet<u32> = member_hit.iter().flatten().copied().collect();
         let f = opts.f_max * (risk - opts.alpha).max(0.0) / (1.0 - opts.alpha);
         let base = match opts.transfer_base {
             TransferBase::Shell => shell.len(),
-            TransferBase::AtRisk => {
-                let mut at_risk = at_risk_voxels(roi, model, &bounds, &idx, opts.corners);
-                at_risk.extend(first_hits);
-                at_risk.sort_unstable();
-                at_risk.dedup();
-                at_risk.len()
-            }
+            TransferBase::AtRisk => shell.iter().filter(|e| e.at_risk || hit_set.contains(&e.idx)).count(),
         };
-        let m = ((f * base as f64).ceil() as usize).clamp(1, shell.len());
         // Riskiest first: smallest key; ties broken by index for determinism.
-        let cmp = |a: &(f64, u32), b: &(f64, u32)| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1));
-        if m < shell.len() {
-            shell.select_nth_unstable_by(m - 1, cmp);
+        shell.sort_unstable_by(|a, b| a.key.total_cmp(&b.key).then(a.idx.cmp(&b.idx)));
+        // Progress guarantee: move at least down to the riskiest voxel that some hitting
+        // member lands in the tumor, so every iteration covers a voxel that caused a hit.
+        let deepest_needed = shell.iter().position(|e| hit_set.contains(&e.idx)).map_or(1, |p| p + 1);
+        let mut m = ((f * base as f64).ceil() as usize).max(deepest_needed).clamp(1, shell.len());
+        // Exact ties move together (whole distance layers for the uniform margin).
+        while m < shell.len() && shell[m].key == shell[m - 1].key {
+            m += 1;
         }
-        let moved: Vec<u32> = shell[..m].iter().map(|s| s.1).collect();
+        let moved: Vec<u32> = shell[..m].iter().map(|e| e.idx).collect();
         shell.drain(..m);
         for &v in &moved {
             state[v as usize] = MARGIN;
         }
         margin_voxels += moved.len();
-        let mut fresh: Vec<u32> = Vec::new();
+        fresh.clear();
         for &v in &moved {
             let [i, j, k] = roi.geometry.unlinear(v as usize);
             for o in &nb {
@@ -268,10 +296,9 @@ pub fn grow(roi: &Roi, model: &RiskModel, method: Method, opts: &GrowOptions, pr
                 }
             }
         }
-        let fresh_keys: Vec<f64> = fresh.par_iter().map(|&i| key(i)).collect();
-        shell.extend(fresh_keys.into_iter().zip(fresh));
-        entry.moved = m;
-        log.push(entry);
+        shell.extend(fresh.par_iter().map(|&i| entry(i)).collect::<Vec<_>>());
+        row.moved = m;
+        log.push(row);
         iteration += 1;
     }
 }
@@ -361,6 +388,18 @@ mod tests {
         let var = grow(&roi, &model, Method::Variable, &opts, None).unwrap();
         let uni = grow(&roi, &model, Method::Uniform, &opts, None).unwrap();
         assert!(var.risk <= 0.05 && uni.risk <= 0.05);
+        // The incremental risk equals the brute-force risk of the final shell.
+        for r in [&var, &uni] {
+            let pts: Vec<Point3> = r.shell.iter().map(|&i| roi.geometry.world_of(i as usize)).collect();
+            let brute = count_hits_brute_force(&model, &pts, &sample_offsets(false, roi.spacing_mm), &roi.tumor_lookup());
+            assert_eq!(r.hits, brute, "{}", r.method);
+            let again = shell_of(&roi, &roi.tumor.iter().zip(&r.margin).map(|(&t, &m)| t | m).collect::<Vec<_>>()).unwrap();
+            let mut a = again.clone();
+            a.sort_unstable();
+            let mut b = r.shell.clone();
+            b.sort_unstable();
+            assert_eq!(a, b, "incrementally maintained shell equals the recomputed shell");
+        }
         let tz = thickness_along(&roi, &var.margin, Vector3::z());
         let tx = thickness_along(&roi, &var.margin, Vector3::x());
         assert!(tz > tx + 1.5, "z thickness {tz} should exceed x thickness {tx}");

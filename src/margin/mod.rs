@@ -132,16 +132,25 @@ impl Roi {
     /// Squared Mahalanobis distance of voxel `idx`'s mean true position to the tumor.
     pub fn mahalanobis_d2(&self, model: &RiskModel, idx: usize, rule: NearestRule) -> f64 {
         let x = self.geometry.world_of(idx);
-        let (mu, s, inv) = model.precision_at(&x);
+        let nearest = self.geometry.world_of(self.nearest_tumor[idx] as usize);
+        self.mahalanobis_d2_at(model, &x, &nearest, rule)
+    }
+
+    /// Squared Mahalanobis distance of an arbitrary displayed point to the tumor.
+    pub fn mahalanobis_d2_point(&self, model: &RiskModel, x: &Point3, rule: NearestRule) -> f64 {
+        let nn = self.boundary_tree.nearest_one::<SquaredEuclidean>(&[x.x, x.y, x.z]);
+        let nearest = self.boundary_points[nn.item as usize];
+        self.mahalanobis_d2_at(model, x, &nearest, rule)
+    }
+
+    fn mahalanobis_d2_at(&self, model: &RiskModel, x: &Point3, euclidean_nearest: &Point3, rule: NearestRule) -> f64 {
+        let (mu, s, inv) = model.precision_at(x);
         let d2_to = |t: &Point3| {
             let d = mu - t;
             (d.transpose() * inv * d)[(0, 0)]
         };
         match rule {
-            NearestRule::Euclidean => {
-                let t = self.geometry.world_of(self.nearest_tumor[idx] as usize);
-                d2_to(&t)
-            }
+            NearestRule::Euclidean => d2_to(euclidean_nearest),
             NearestRule::Mahalanobis => {
                 let q = [mu.x, mu.y, mu.z];
                 let nn = self.boundary_tree.nearest_one::<SquaredEuclidean>(&q);

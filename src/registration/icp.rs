@@ -35,6 +35,9 @@ pub struct IcpOptions {
     pub tol_rotation_rad: f64,
     /// ... and translates less than this (mm).
     pub tol_translation_mm: f64,
+    /// ... or when the RMSE changes by less than this fraction between iterations
+    /// (point-to-plane slides tangentially in steps of ~0.01 mm that never vanish).
+    pub tol_rmse_relative: f64,
     /// Correspondences farther than this are ignored (`None`: keep all).
     pub max_correspondence_mm: Option<f64>,
 }
@@ -44,8 +47,9 @@ impl Default for IcpOptions {
         Self {
             metric: IcpMetric::PointToPlane,
             max_iterations: 60,
-            tol_rotation_rad: 1e-6,
-            tol_translation_mm: 1e-5,
+            tol_rotation_rad: 1e-4,
+            tol_translation_mm: 1e-3,
+            tol_rmse_relative: 1e-5,
             max_correspondence_mm: None,
         }
     }
@@ -97,6 +101,7 @@ pub fn icp(source: &[Point3], target: &dyn Target, init: &Iso3, opts: &IcpOption
     let mut matched = vec![Point3::origin(); source.len()];
     let mut normals = vec![Vector3::zeros(); source.len()];
     let mut rmse = f64::INFINITY;
+    let mut prev_rmse;
     let mut inliers = 0;
     let max_d2 = opts.max_correspondence_mm.map_or(f64::INFINITY, |d| d * d);
     for it in 1..=opts.max_iterations {
@@ -115,7 +120,11 @@ pub fn icp(source: &[Point3], target: &dyn Target, init: &Iso3, opts: &IcpOption
                 inliers += 1;
             }
         }
+        prev_rmse = rmse;
         rmse = (sse / source.len() as f64).sqrt();
+        if (prev_rmse - rmse).abs() <= opts.tol_rmse_relative * rmse {
+            return Ok(IcpResult { transform: t, rmse_mm: rmse, iterations: it, converged: true, inliers });
+        }
         if inliers < 6 {
             return Ok(IcpResult { transform: t, rmse_mm: rmse, iterations: it, converged: false, inliers });
         }

@@ -3,6 +3,7 @@
 
 pub mod ensemble;
 pub mod icp;
+pub mod io;
 pub mod target;
 
 use serde::{Deserialize, Serialize};

@@ -1,0 +1,344 @@
+//! Phantoms (the paper used a simulated tumor in a real kidney CT): a procedural
+//! kidney-shaped phantom with a tumor (the built-in default case, made by our code, needing
+//! no data), tumor implantation into a given kidney segmentation, and swab simulation with a
+//! known ground-truth robot ↔ image transform.
+
+use rand::{Rng, SeedableRng};
+use rand_distr::{Distribution, Normal};
+use serde::{Deserialize, Serialize};
+
+use crate::error::VolumeError;
+use crate::math::{rigid_about, Iso3, Matrix3, Point3, UnitQuat, Vector3};
+use crate::mesh::TriMesh;
+use crate::volume::{Geometry, Mask};
+
+/// Default exposed direction (LPS): anterior (−y) and lateral for a right kidney (−x).
+pub const DEFAULT_EXPOSED_DIRECTION: [f64; 3] = [-0.6, -0.8, 0.0];
+
+/// Tumor shape to implant.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "shape", rename_all = "snake_case", deny_unknown_fields)]
+pub enum TumorShape {
+    /// An ellipsoid with these diameters (mm) along its own axes.
+    Ellipsoid { diameters_mm: [f64; 3] },
+    /// A lobulated tumor: a sphere of `diameter_mm` whose radius varies by up to
+    /// ±`roughness` (fraction) with low-frequency lobes.
+    Irregular { diameter_mm: f64, roughness: f64 },
+}
+
+impl TumorShape {
+    pub fn sphere(diameter_mm: f64) -> Self {
+        TumorShape::Ellipsoid { diameters_mm: [diameter_mm; 3] }
+    }
+    pub fn max_radius(&self) -> f64 {
+        match *self {
+            TumorShape::Ellipsoid { diameters_mm } => diameters_mm.iter().copied().fold(0.0, f64::max) / 2.0,
+            TumorShape::Irregular { diameter_mm, roughness } => diameter_mm / 2.0 * (1.0 + roughness.abs()),
+        }
+    }
+}
+
+/// Where and how to implant a tumor.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TumorPlacement {
+    pub shape: TumorShape,
+    /// Depth of the tumor centre below the kidney surface (mm); 0 = half exophytic,
+    /// negative = mostly outside.
+    pub depth_mm: f64,
+    /// The tumor sits at the kidney surface point farthest along this direction (LPS).
+    pub site_direction: [f64; 3],
+}
+
+impl Default for TumorPlacement {
+    fn default() -> Self {
+        Self { shape: TumorShape::sphere(25.0), depth_mm: 5.0, site_direction: DEFAULT_EXPOSED_DIRECTION }
+    }
+}
+
+/// Kidney and tumor masks on one grid.
+#[derive(Debug, Clone)]
+pub struct PhantomCase {
+    /// Kidney tissue (tumor voxels excluded).
+    pub kidney: Mask,
+    pub tumor: Mask,
+    pub tumor_centre: Point3,
+}
+
+fn smooth_lobes(dir: &Vector3, lobes: &[(Vector3, f64)]) -> f64 {
+    lobes.iter().map(|(d, a)| a * (3.0 * dir.dot(d)).cos()).sum()
+}
+
+/// Procedurally generated right kidney (≈ 110 × 60 × 45 mm bean with a hilum) on a
+/// CT-like anisotropic grid (0.7 × 0.7 × 1.0 mm, LPS), with a tumor implanted at the
+/// exposed anterolateral surface.
+pub fn procedural_kidney(placement: &TumorPlacement, seed: u64) -> Result<PhantomCase, VolumeError> {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x6b69_646e_6579);
+    // Kidney frame: u = long axis, v = medio-lateral (medial = +v), w = antero-posterior.
+    let centre = Point3::new(-70.0, 20.0, -150.0);
+    let tilt = UnitQuat::from_scaled_axis(Vector3::new(0.0, 0.25, 0.0)) * UnitQuat::from_scaled_axis(Vector3::new(0.2, 0.0, 0.0));
+    let axes = tilt.to_rotation_matrix().into_inner();
+    // columns: u -> mostly z (S-I), v -> mostly x (medial for a right kidney is +x), w -> y
+    let frame = axes * Matrix3::new(0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 1.0, 0.0, 0.0);
+    let (a, b, c) = (55.0, 29.0, 22.0);
+    let lobes: Vec<(Vector3, f64)> = (0..4)
+        .map(|_| {
+            let d = Vector3::new(rng.random::<f64>() - 0.5, rng.random::<f64>() - 0.5, rng.random::<f64>() - 0.5).normalize();
+            (d, 0.03 * (rng.random::<f64>() - 0.5))
+        })
+        .collect();
+    let spacing = [0.7, 0.7, 1.0];
+    let half = [48.0 + 25.0, 48.0 + 25.0, 60.0 + 25.0];
+    let dims = [(2.0 * half[0] / spacing[0]) as usize, (2.0 * half[1] / spacing[1]) as usize, (2.0 * half[2] / spacing[2]) as usize];
+    let origin = Point3::new(centre.x - half[0], centre.y - half[1], centre.z - half[2]);
+    let g = Geometry::new(dims, origin, Matrix3::from_diagonal(&Vector3::new(spacing[0], spacing[1], spacing[2])))?;
+    let inv = frame.transpose();
+    let inside_kidney = |p: &Point3| -> bool {
+        let l = inv * (p - centre);
+        let (u, mut v, w) = (l.x, l.y, l.z);
+        // Bean: bend the medio-lateral coordinate with the long axis.
+        v += 0.006 * u * u - 6.0;
+        let r = ((u / a).powi(2) + (v / b).powi(2) + (w / c).powi(2)).sqrt();
+        let dir = Vector3::new(u / a, v / b, w / c).normalize();
+        if r > 1.0 + smooth_lobes(&dir, &lobes) {
+            return false;
+        }
+        // Hilum: a notch on the medial side.
+        let hilum = Vector3::new(u, v - (b - 2.0), w * 1.3);
+        hilum.norm() > 15.0
+    };
+    let mut kidney = Mask::empty(g.clone());
+    for idx in 0..g.len() {
+        if inside_kidney(&g.world_of(idx)) {
+            kidney.data[idx] = 1;
+        }
+    }
+    let tumor = implant_tumor(&kidney, placement, seed)?;
+    let centre = tumor.1;
+    let mut tumor_mask = tumor.0;
+    for (k, t) in kidney.data.iter_mut().zip(&tumor_mask.data) {
+        if *t != 0 {
+            *k = 0;
+        }
+    }
+    tumor_mask.geometry = g;
+    Ok(PhantomCase { kidney, tumor: tumor_mask, tumor_centre: centre })
+}
+
+/// Implant a tumor into a kidney mask: at the kidney surface point farthest along
+/// `site_direction`, the tumor centre `depth_mm` below the surface along the inward normal.
+/// Returns the tumor mask (same grid) and its centre.
+pub fn implant_tumor(kidney: &Mask, placement: &TumorPlacement, seed: u64) -> Result<(Mask, Point3), VolumeError> {
+    let dir = Vector3::from(placement.site_direction);
+    if !(dir.norm() > 0.0 && dir.iter().all(|v| v.is_finite())) {
+        return Err(VolumeError::Geometry("tumor site direction must be a non-zero vector".into()));
+    }
+    let dir = dir.normalize();
+    let g = &kidney.geometry;
+    let centroid = kidney.centroid().ok_or_else(|| VolumeError::Geometry("kidney mask is empty".into()))?;
+    // Surface point: the kidney voxel farthest along `dir` among those near the ray from the centroid.
+    let mut best: Option<(f64, Point3)> = None;
+    for (idx, &k) in kidney.data.iter().enumerate() {
+        if k == 0 {
+            continue;
+        }
+        let p = g.world_of(idx);
+        let rel = p - centroid;
+        let along = rel.dot(&dir);
+        let off = (rel - dir * along).norm();
+        if off < 4.0 && best.is_none_or(|(b, _)| along > b) {
+            best = Some((along, p));
+        }
+    }
+    let (_, surface) = best.ok_or_else(|| VolumeError::Geometry("no kidney surface along the tumor site direction".into()))?;
+    let centre = surface - dir * placement.depth_mm;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x7475_6d6f_72);
+    let orient = UnitQuat::from_scaled_axis(Vector3::new(rng.random::<f64>(), rng.random::<f64>(), rng.random::<f64>()) * 0.8);
+    let lobes: Vec<(Vector3, f64)> = (0..5)
+        .map(|_| (Vector3::new(rng.random::<f64>() - 0.5, rng.random::<f64>() - 0.5, rng.random::<f64>() - 0.5).normalize(), rng.random::<f64>() * 2.0 - 1.0))
+        .collect();
+    let norm: f64 = lobes.iter().map(|l| l.1.abs()).sum::<f64>().max(1e-9);
+    let inside = |p: &Point3| -> bool {
+        let l = orient.inverse() * (p - centre);
+        match placement.shape {
+            TumorShape::Ellipsoid { diameters_mm: d } => (2.0 * l.x / d[0]).powi(2) + (2.0 * l.y / d[1]).powi(2) + (2.0 * l.z / d[2]).powi(2) <= 1.0,
+            TumorShape::Irregular { diameter_mm, roughness } => {
+                let r = l.norm();
+                if r == 0.0 {
+                    return true;
+                }
+                let u = l / r;
+                let bump: f64 = lobes.iter().map(|(d, a)| a * (2.0 * u.dot(d)).cos()).sum::<f64>() / norm;
+                r <= diameter_mm / 2.0 * (1.0 + roughness * bump)
+            }
+        }
+    };
+    let rmax = placement.shape.max_radius();
+    if !(rmax > 0.0 && rmax.is_finite()) {
+        return Err(VolumeError::Geometry(format!("tumor size {rmax} mm must be positive")));
+    }
+    let mut tumor = Mask::empty(g.clone());
+    // Only visit the tumor's bounding box in index space.
+    let mut lo = [usize::MAX; 3];
+    let mut hi = [0usize; 3];
+    for dx in [-rmax, rmax] {
+        for dy in [-rmax, rmax] {
+            for dz in [-rmax, rmax] {
+                let c = g.index_of(&(centre + Vector3::new(dx, dy, dz)));
+                for a in 0..3 {
+                    let f = c[a].floor().max(0.0) as usize;
+                    let cc = (c[a].ceil().max(0.0) as usize + 1).min(g.dims[a]);
+                    lo[a] = lo[a].min(f.min(g.dims[a]));
+                    hi[a] = hi[a].max(cc);
+                }
+            }
+        }
+    }
+    for k in lo[2]..hi[2] {
+        for j in lo[1]..hi[1] {
+            for i in lo[0]..hi[0] {
+                if inside(&g.world([i as f64, j as f64, k as f64])) {
+                    let idx = g.linear(i, j, k);
+                    tumor.data[idx] = 1;
+                }
+            }
+        }
+    }
+    if tumor.count() == 0 {
+        return Err(VolumeError::Geometry("implanted tumor is empty (smaller than a voxel?)".into()));
+    }
+    Ok((tumor, centre))
+}
+
+/// Swab simulation settings.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SwabOptions {
+    pub n_points: usize,
+    /// Tool-tip measurement noise σ (mm, isotropic).
+    pub noise_sd_mm: f64,
+    /// Fraction of the exposed surface area the swab patch covers.
+    pub coverage: f64,
+    /// Direction the surgeon sees the kidney from (LPS); surface facing it is exposed.
+    pub exposed_direction: [f64; 3],
+    /// Error of the initial registration guess: rotation (deg) and translation (mm).
+    pub guess_error_deg: f64,
+    pub guess_error_mm: f64,
+}
+
+impl Default for SwabOptions {
+    fn default() -> Self {
+        Self { n_points: 553, noise_sd_mm: 1.0, coverage: 0.5, exposed_direction: DEFAULT_EXPOSED_DIRECTION, guess_error_deg: 5.0, guess_error_mm: 5.0 }
+    }
+}
+
+/// A simulated swab: points in the robot frame plus the truth.
+#[derive(Debug, Clone)]
+pub struct SimulatedSwab {
+    pub points_robot: Vec<Point3>,
+    /// Ground truth: maps image mm to robot mm.
+    pub robot_from_image: Iso3,
+    /// A perturbed guess of `image_from_robot` for the registration to start from.
+    pub initial_guess: Iso3,
+    /// Triangles of the organ surface in the patch.
+    pub patch_triangles: usize,
+    pub patch_area_mm2: f64,
+    pub exposed_area_mm2: f64,
+}
+
+/// A fixed, arbitrary robot base pose relative to the CT (seeded).
+pub fn ground_truth_robot_from_image(seed: u64) -> Iso3 {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x726f_626f_74);
+    let axis = Vector3::new(rng.random::<f64>() - 0.5, rng.random::<f64>() - 0.5, rng.random::<f64>() - 0.5).normalize();
+    let angle = 0.4 + rng.random::<f64>();
+    let t = Vector3::new(120.0, -40.0, 310.0) + Vector3::new(rng.random::<f64>(), rng.random::<f64>(), rng.random::<f64>()) * 20.0;
+    Iso3::from_parts(t.into(), UnitQuat::from_scaled_axis(axis * angle))
+}
+
+/// Simulate a swab over a patch of about `coverage` of the exposed surface of `organ`
+/// (kidney ∪ tumor surface, image frame).
+pub fn simulate_swab(organ: &TriMesh, opts: &SwabOptions, seed: u64) -> Result<SimulatedSwab, VolumeError> {
+    let view = Vector3::from(opts.exposed_direction);
+    if !(view.norm() > 0.0) || !(opts.coverage > 0.0 && opts.coverage <= 1.0) || opts.n_points == 0 {
+        return Err(VolumeError::Geometry("swab: exposed direction must be non-zero, coverage in (0, 1], points > 0".into()));
+    }
+    let view = view.normalize();
+    let nt = organ.triangles.len();
+    let centres: Vec<Point3> = (0..nt).map(|t| {
+        let [a, b, c] = organ.triangle(t);
+        Point3::from((a.coords + b.coords + c.coords) / 3.0)
+    }).collect();
+    let areas: Vec<f64> = (0..nt).map(|t| 0.5 * organ.face_normal(t).norm()).collect();
+    let exposed: Vec<bool> = (0..nt).map(|t| {
+        let n = organ.face_normal(t);
+        n.norm() > 0.0 && n.normalize().dot(&view) > 0.25
+    }).collect();
+    let exposed_area: f64 = (0..nt).filter(|&t| exposed[t]).map(|t| areas[t]).sum();
+    if exposed_area <= 0.0 {
+        return Err(VolumeError::Geometry("no exposed surface faces the given direction".into()));
+    }
+    // Patch centre: the exposed face farthest along the view direction; patch = exposed faces
+    // within radius ρ, ρ found by bisection so that the area ≈ coverage · exposed area.
+    let centre = (0..nt).filter(|&t| exposed[t]).max_by(|&x, &y| centres[x].coords.dot(&view).total_cmp(&centres[y].coords.dot(&view))).map(|t| centres[t]).unwrap_or_else(Point3::origin);
+    let area_within = |rho: f64| -> f64 { (0..nt).filter(|&t| exposed[t] && (centres[t] - centre).norm() <= rho).map(|t| areas[t]).sum() };
+    let (mut lo, mut hi) = (0.0, 300.0);
+    for _ in 0..50 {
+        let mid = 0.5 * (lo + hi);
+        if area_within(mid) < opts.coverage * exposed_area {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    let rho = hi;
+    let in_patch = |t: usize| exposed[t] && (centres[t] - centre).norm() <= rho;
+    let patch_triangles = (0..nt).filter(|&t| in_patch(t)).count();
+    let patch_area = area_within(rho);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x7377_6162);
+    let pts = organ.sample_surface(opts.n_points, in_patch, &mut rng);
+    let noise = Normal::new(0.0, opts.noise_sd_mm.max(0.0)).map_err(|e| VolumeError::Geometry(e.to_string()))?;
+    let truth = ground_truth_robot_from_image(seed);
+    let points_robot = pts
+        .iter()
+        .map(|p| truth * (p + Vector3::new(noise.sample(&mut rng), noise.sample(&mut rng), noise.sample(&mut rng))))
+        .collect::<Vec<_>>();
+    // Guess: truth perturbed by a rotation of guess_error_deg about a random axis through the
+    // swab centroid and a translation of guess_error_mm in a random direction.
+    let rand_dir = |rng: &mut rand_chacha::ChaCha8Rng| Vector3::new(rng.random::<f64>() - 0.5, rng.random::<f64>() - 0.5, rng.random::<f64>() - 0.5).normalize();
+    let c = crate::registration::centroid(&pts);
+    let err = rigid_about(&c, &(rand_dir(&mut rng) * opts.guess_error_deg.to_radians()), &(rand_dir(&mut rng) * opts.guess_error_mm));
+    let initial_guess = err * truth.inverse();
+    Ok(SimulatedSwab { points_robot, robot_from_image: truth, initial_guess, patch_triangles, patch_area_mm2: patch_area, exposed_area_mm2: exposed_area })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn procedural_phantom_is_kidney_sized_with_a_25mm_tumor_at_the_surface() {
+        let case = procedural_kidney(&TumorPlacement::default(), 1).unwrap();
+        let kv = case.kidney.volume_mm3() / 1000.0;
+        assert!((80.0..250.0).contains(&kv), "kidney volume {kv} cm3");
+        let tv = case.tumor.volume_mm3();
+        let expect = 4.0 / 3.0 * std::f64::consts::PI * 12.5f64.powi(3);
+        assert!((tv / expect - 1.0).abs() < 0.05, "tumor volume {tv} vs {expect}");
+        // Tumor is partly inside the kidney region: kidney voxels surround part of it.
+        let (lo, hi) = case.tumor.bbox().unwrap();
+        for a in 0..3 {
+            assert!(lo[a] > 0 && hi[a] < case.tumor.geometry.dims[a], "tumor touches the image edge");
+        }
+        // Deterministic.
+        let again = procedural_kidney(&TumorPlacement::default(), 1).unwrap();
+        assert_eq!(again.tumor.data, case.tumor.data);
+        assert_eq!(again.kidney.data, case.kidney.data);
+    }
+
+    #[test]
+    fn irregular_tumor_has_about_the_requested_size() {
+        let placement = TumorPlacement { shape: TumorShape::Irregular { diameter_mm: 20.0, roughness: 0.2 }, ..Default::default() };
+        let case = procedural_kidney(&placement, 4).unwrap();
+        let eq_d = (6.0 * case.tumor.volume_mm3() / std::f64::consts::PI).cbrt();
+        assert!((eq_d - 20.0).abs() < 3.0, "equivalent diameter {eq_d}");
+    }
+}

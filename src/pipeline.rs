@@ -1,0 +1,322 @@
+//! The planning session: one entry point per stage, reading like the paper.
+//!
+//! ```text
+//! Case (segmentation → kidney, tumor, organ surface)
+//!   └─ Plan::run
+//!        ├─ register        II-A  multi-start ICP of the swab around the guess
+//!        ├─ ensemble        II-B  Nr perturbed, re-noised registrations → E_i
+//!        ├─ roi             isotropic working grid, distance fields
+//!        └─ grow (×method)  II-C overall risk, II-D point risk, II-E growth
+//! ```
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use serde::Serialize;
+
+use crate::config::{Config, Methods};
+use crate::error::{MarginError, Result, VolumeError};
+use crate::margin::grow::{grow, GrowResult, Method};
+use crate::margin::{RiskModel, Roi};
+use crate::math::{Iso3, Point3};
+use crate::mesh::{extract_surface, TriMesh};
+use crate::phantom::{PhantomCase, TumorPlacement};
+use crate::registration::target::{downsample_vertices, MeshTarget, PointTarget, Target};
+use crate::registration::{ensemble, register_nominal, Ensemble, IcpMetric, Nominal};
+use crate::volume::seg::{SegmentSelector, Segmentation};
+use crate::volume::{Geometry, Mask};
+
+/// Progress reporting hooks (the CLI shows bars; the library default is silent).
+pub trait Progress: Sync {
+    fn phase(&self, _name: &str, _total: u64) {}
+    fn tick(&self) {}
+    fn growth(&self, _method: Method, _risk: f64) {}
+    fn done(&self) {}
+}
+
+impl Progress for () {}
+
+/// Where a case came from (recorded in the report).
+#[derive(Debug, Clone, Serialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum CaseSource {
+    Phantom { seed: u64, placement: TumorPlacement },
+    Files { segmentation: PathBuf, kidney_segment: String, tumor_file: PathBuf, tumor_segment: String, surface_stl: Option<PathBuf> },
+}
+
+/// The preoperative plan: kidney and tumor masks (cropped around the organ) and the organ
+/// surface in image mm.
+#[derive(Debug, Clone)]
+pub struct Case {
+    pub source: CaseSource,
+    /// Geometry of the input segmentation (outputs are in its physical space).
+    pub source_geometry: Geometry,
+    pub kidney: Mask,
+    pub tumor: Mask,
+    /// Kidney ∪ tumor surface: what the swab touches.
+    pub surface: TriMesh,
+}
+
+fn check_tumor_not_at_edge(tumor: &Mask) -> std::result::Result<(), MarginError> {
+    if let Some((lo, hi)) = tumor.bbox() {
+        for a in 0..3 {
+            let axis = ['i', 'j', 'k'][a];
+            if lo[a] == 0 {
+                return Err(MarginError::TumorAtEdge { axis, index: 0 });
+            }
+            if hi[a] == tumor.geometry.dims[a] {
+                return Err(MarginError::TumorAtEdge { axis, index: hi[a] - 1 });
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Crop two masks on one grid to the bounding box of their union plus `pad_mm`.
+fn crop_pair(kidney: &Mask, tumor: &Mask, pad_mm: f64) -> std::result::Result<(Mask, Mask), VolumeError> {
+    let organ = Mask { geometry: kidney.geometry.clone(), data: kidney.data.iter().zip(&tumor.data).map(|(&k, &t)| k | t).collect() };
+    let (lo, hi) = organ.bbox().ok_or_else(|| VolumeError::Geometry("kidney and tumor are empty".into()))?;
+    let sp = kidney.geometry.spacing_mm();
+    let mut l = [0; 3];
+    let mut h = [0; 3];
+    for a in 0..3 {
+        let p = (pad_mm / sp[a]).ceil() as usize;
+        l[a] = lo[a].saturating_sub(p);
+        h[a] = (hi[a] + p).min(kidney.geometry.dims[a]);
+    }
+    Ok((kidney.crop(l, h)?, tumor.crop(l, h)?))
+}
+
+impl Case {
+    /// The built-in default: a procedural kidney phantom with a tumor.
+    pub fn phantom(placement: &TumorPlacement, seed: u64, smoothing: usize) -> Result<Self> {
+        let PhantomCase { kidney, tumor, .. } = crate::phantom::procedural_kidney(placement, seed)?;
+        check_tumor_not_at_edge(&tumor)?;
+        let source_geometry = kidney.geometry.clone();
+        Self::assemble(CaseSource::Phantom { seed, placement: *placement }, source_geometry, kidney, tumor, None, smoothing)
+    }
+
+    /// From files: kidney (and tumor) segments of a segmentation, the tumor optionally from a
+    /// second file, the organ surface optionally from an STL (image LPS mm).
+    pub fn from_files(
+        segmentation: &Path,
+        kidney_segment: &SegmentSelector,
+        tumor_file: Option<&Path>,
+        tumor_segment: &SegmentSelector,
+        surface_stl: Option<&Path>,
+        smoothing: usize,
+    ) -> Result<Self> {
+        let seg = Segmentation::load(segmentation)?;
+        let kidney = seg.mask(kidney_segment)?;
+        let tumor = match tumor_file {
+            None => seg.mask(tumor_segment)?,
+            Some(p) => {
+                let tseg = Segmentation::load(p)?;
+                let t = tseg.mask(tumor_segment)?;
+                check_tumor_not_at_edge(&t)?;
+                if t.geometry == kidney.geometry {
+                    t
+                } else {
+                    crate::volume::resample::resample_nearest(&t, &kidney.geometry)
+                }
+            }
+        };
+        if tumor.count() == 0 {
+            return Err(VolumeError::EmptySegment { path: tumor_file.unwrap_or(segmentation).to_path_buf(), what: "tumor (inside the kidney image)".into(), label: 0 }.into());
+        }
+        check_tumor_not_at_edge(&tumor)?;
+        let source_geometry = kidney.geometry.clone();
+        let (kidney, tumor) = crop_pair(&kidney, &tumor, 10.0)?;
+        drop(seg);
+        let surface = match surface_stl {
+            Some(p) => Some(crate::mesh::io::read_stl(p)?),
+            None => None,
+        };
+        let source = CaseSource::Files {
+            segmentation: segmentation.to_path_buf(),
+            kidney_segment: kidney_segment.to_string(),
+            tumor_file: tumor_file.unwrap_or(segmentation).to_path_buf(),
+            tumor_segment: tumor_segment.to_string(),
+            surface_stl: surface_stl.map(Path::to_path_buf),
+        };
+        Self::assemble(source, source_geometry, kidney, tumor, surface, smoothing)
+    }
+
+    fn assemble(source: CaseSource, source_geometry: Geometry, kidney: Mask, tumor: Mask, surface: Option<TriMesh>, smoothing: usize) -> Result<Self> {
+        let surface = match surface {
+            Some(s) => s,
+            None => {
+                let organ = Mask { geometry: kidney.geometry.clone(), data: kidney.data.iter().zip(&tumor.data).map(|(&k, &t)| k | t).collect() };
+                extract_surface(&organ, smoothing)
+            }
+        };
+        if surface.is_empty() {
+            return Err(VolumeError::Geometry("kidney surface is empty".into()).into());
+        }
+        Ok(Self { source, source_geometry, kidney, tumor, surface })
+    }
+
+    pub fn tumor_centre(&self) -> Point3 {
+        self.tumor.centroid().unwrap_or_else(Point3::origin)
+    }
+}
+
+/// Wall time per phase (s).
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct Timings {
+    pub target_s: f64,
+    pub nominal_registration_s: f64,
+    pub ensemble_s: f64,
+    pub distance_fields_s: f64,
+    pub growth_s: Vec<(Method, f64)>,
+}
+
+/// Registration quality, as reported.
+#[derive(Debug, Clone, Serialize)]
+pub struct RegistrationSummary {
+    pub metric: IcpMetric,
+    pub target_points: usize,
+    pub swab_points: usize,
+    pub nominal_rmse_mm: f64,
+    pub nominal_iterations: usize,
+    pub nominal_converged: bool,
+    pub starts_tried: usize,
+    pub best_start: usize,
+    pub members: usize,
+    pub members_converged: usize,
+    pub wrong_fits: usize,
+    pub wrong_fits_excluded: bool,
+    pub member_rmse_median_mm: f64,
+    /// R² of the error displacement at the tumor centre on the perturbation parameters.
+    pub r2_error_on_perturbation: f64,
+    /// RMS of |E_i c − c| at the tumor centre (mm).
+    pub error_rms_at_tumor_mm: f64,
+    /// When the ground truth is known: |E_true c − c| of the nominal registration.
+    pub true_error_at_tumor_mm: Option<f64>,
+}
+
+/// Everything a run produced.
+pub struct PlanResult {
+    pub nominal: Nominal,
+    pub ensemble: Ensemble,
+    pub registration: RegistrationSummary,
+    pub roi: Roi,
+    pub model: RiskModel,
+    pub margins: Vec<GrowResult>,
+    pub timings: Timings,
+}
+
+/// A planning problem: the case, the swab (robot frame), the guess and the checked config.
+pub struct Plan {
+    pub case: Case,
+    pub swab_robot: Vec<Point3>,
+    /// Initial guess of `image_from_robot`.
+    pub guess: Iso3,
+    pub config: Config,
+    /// Ground-truth `image_from_robot`, when simulated.
+    pub truth: Option<Iso3>,
+}
+
+impl Plan {
+    /// The registration target for the configured metric.
+    pub fn target(&self) -> Result<(Box<dyn Target>, usize)> {
+        let reg = &self.config.registration;
+        Ok(match reg.icp.metric {
+            IcpMetric::PointToPoint => {
+                let keep = reg.target_points.resolve(self.case.surface.vertices.len());
+                let (p, n) = downsample_vertices(&self.case.surface, keep, self.config.seed);
+                let len = p.len();
+                (Box::new(PointTarget::new(p, n)?), len)
+            }
+            IcpMetric::PointToPlane => (Box::new(MeshTarget::new(&self.case.surface)?), self.case.surface.vertices.len()),
+        })
+    }
+
+    /// II-A: nominal registration.
+    pub fn register(&self, target: &dyn Target) -> Result<Nominal> {
+        Ok(register_nominal(&self.swab_robot, target, &self.guess, &self.config.registration.icp, &self.config.registration.nominal)?)
+    }
+
+    /// II-B: the registration ensemble around the nominal registration.
+    pub fn ensemble(&self, target: &dyn Target, nominal: &Nominal, progress: &dyn Progress) -> Result<Ensemble> {
+        let swab_image: Vec<Point3> = self.swab_robot.iter().map(|p| nominal.image_from_robot * p).collect();
+        progress.phase("ensemble", self.config.ensemble.n_registrations as u64);
+        let tick = || progress.tick();
+        let e = ensemble::run(&swab_image, target, &self.config.ensemble, &self.config.registration.icp, nominal.fit.rmse_mm, self.config.seed, true, Some(&tick))?;
+        progress.done();
+        Ok(e)
+    }
+
+    /// The whole pipeline.
+    pub fn run(&self, progress: &dyn Progress) -> Result<PlanResult> {
+        self.config.validate()?;
+        let mut timings = Timings::default();
+        let t0 = Instant::now();
+        let (target, target_points) = self.target()?;
+        timings.target_s = t0.elapsed().as_secs_f64();
+
+        let t = Instant::now();
+        let nominal = self.register(target.as_ref())?;
+        timings.nominal_registration_s = t.elapsed().as_secs_f64();
+
+        let t = Instant::now();
+        let ens = self.ensemble(target.as_ref(), &nominal, progress)?;
+        timings.ensemble_s = t.elapsed().as_secs_f64();
+
+        let t = Instant::now();
+        let grid = &self.config.grid;
+        let roi = Roi::new(&self.case.tumor, Some(&self.case.kidney), grid.spacing_mm, grid.roi_padding_mm)?;
+        let exclude = self.config.margin.exclude_wrong_fits;
+        let mut affines = ens.true_from_displayed(exclude);
+        if affines.is_empty() {
+            // Every member was a wrong fit: keep them all rather than claim no risk.
+            affines = ens.true_from_displayed(false);
+        }
+        let model = RiskModel::new(affines, grid.spacing_mm.powi(2) / 12.0);
+        timings.distance_fields_s = t.elapsed().as_secs_f64();
+
+        let methods: &[Method] = match self.config.margin.methods {
+            Methods::Variable => &[Method::Variable],
+            Methods::Uniform => &[Method::Uniform],
+            Methods::Both => &[Method::Variable, Method::Uniform],
+        };
+        let opts = self.config.margin.grow_options();
+        let mut margins = Vec::new();
+        for &m in methods {
+            let t = Instant::now();
+            progress.phase(&format!("{m} margin"), 0);
+            let cb = |r: f64| progress.growth(m, r);
+            margins.push(grow(&roi, &model, m, &opts, Some(&cb))?);
+            progress.done();
+            timings.growth_s.push((m, t.elapsed().as_secs_f64()));
+        }
+
+        let c = self.case.tumor_centre();
+        let mut rmses: Vec<f64> = ens.members.iter().map(|m| m.rmse_mm).collect();
+        rmses.sort_by(f64::total_cmp);
+        let err_rms = (ens.members.iter().map(|m| (m.error * c - c).norm_squared()).sum::<f64>() / ens.len().max(1) as f64).sqrt();
+        let registration = RegistrationSummary {
+            metric: self.config.registration.icp.metric,
+            target_points,
+            swab_points: self.swab_robot.len(),
+            nominal_rmse_mm: nominal.fit.rmse_mm,
+            nominal_iterations: nominal.fit.iterations,
+            nominal_converged: nominal.fit.converged,
+            starts_tried: nominal.starts_tried,
+            best_start: nominal.best_start,
+            members: ens.len(),
+            members_converged: ens.members.iter().filter(|m| m.converged).count(),
+            wrong_fits: ens.wrong_fits(),
+            wrong_fits_excluded: exclude,
+            member_rmse_median_mm: rmses.get(rmses.len() / 2).copied().unwrap_or(f64::NAN),
+            r2_error_on_perturbation: ens.r2_on_perturbation(&c),
+            error_rms_at_tumor_mm: err_rms,
+            true_error_at_tumor_mm: self.truth.map(|truth| {
+                // Displayed position of c is nominal·truth⁻¹·c.
+                let e = nominal.image_from_robot * truth.inverse();
+                (e * c - c).norm()
+            }),
+        };
+        Ok(PlanResult { nominal, ensemble: ens, registration, roi, model, margins, timings })
+    }
+}

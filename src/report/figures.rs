@@ -1,0 +1,148 @@
+//! PNG figures (plotters): orthogonal slices through the tumor with the kidney, tumor and
+//! margins, and the overall risk against the growth iteration.
+
+use std::path::Path;
+use std::sync::OnceLock;
+
+use plotters::prelude::*;
+
+use crate::error::OutputError;
+use crate::margin::grow::{GrowResult, Method};
+use crate::math::{Point3, Vector3};
+use crate::report::OutputVolumes;
+
+static FONT: OnceLock<bool> = OnceLock::new();
+
+/// Register a system TrueType font for labels (Debian's fonts-dejavu-core). Without one the
+/// figures are drawn without text.
+fn fonts_available() -> bool {
+    *FONT.get_or_init(|| {
+        for p in ["/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf", "/usr/share/fonts/TTF/DejaVuSans.ttf", "/usr/share/fonts/dejavu/DejaVuSans.ttf"] {
+            if let Ok(bytes) = std::fs::read(p) {
+                // Registered once per process; the font must live for the program's lifetime.
+                let leaked: &'static [u8] = Box::leak(bytes.into_boxed_slice());
+                if plotters::style::register_font("sans-serif", FontStyle::Normal, leaked).is_ok() {
+                    return true;
+                }
+            }
+        }
+        false
+    })
+}
+
+fn perr(path: &Path, e: impl std::fmt::Display) -> OutputError {
+    OutputError::Other { path: path.to_path_buf(), msg: format!("figure: {e}") }
+}
+
+const PANEL: u32 = 420;
+
+/// Axial, coronal and sagittal slices through `centre`: kidney grey, tumor red, variable
+/// margin outlined green, uniform margin outlined blue. Radiological display (patient right
+/// on the left of the image, anterior up on axial, superior up on coronal/sagittal).
+pub fn slices_png(path: &Path, vols: &OutputVolumes, centre: &Point3) -> Result<(), OutputError> {
+    let text = fonts_available();
+    let w = PANEL * 3;
+    let h = PANEL + if text { 60 } else { 0 };
+    let root = BitMapBackend::new(path, (w, h)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| perr(path, e))?;
+    let g = &vols.geometry;
+    let fov_mm = 80.0;
+    let mm_per_px = fov_mm / PANEL as f64;
+    // (title, horizontal axis, vertical axis (downwards on screen))
+    let views: [(&str, Vector3, Vector3); 3] = [
+        ("axial", Vector3::x(), Vector3::y()),
+        ("coronal", Vector3::x(), -Vector3::z()),
+        ("sagittal", Vector3::y(), -Vector3::z()),
+    ];
+    let find = |m: Method| vols.margins.iter().find(|(mm, _)| *mm == m).map(|(_, d)| d);
+    let var = find(Method::Variable);
+    let uni = find(Method::Uniform);
+    for (vi, (title, hx, vy)) in views.iter().enumerate() {
+        let x0 = vi as u32 * PANEL;
+        let y0 = if text { 30 } else { 0 };
+        let sample = |px: i64, py: i64| -> Option<usize> {
+            let u = (px as f64 - PANEL as f64 / 2.0) * mm_per_px;
+            let v = (py as f64 - PANEL as f64 / 2.0) * mm_per_px;
+            g.nearest_voxel(&(centre + hx * u + vy * v))
+        };
+        let at = |d: Option<&Vec<u8>>, idx: Option<usize>| -> bool { matches!((d, idx), (Some(d), Some(i)) if d[i] != 0) };
+        for py in 0..PANEL as i64 {
+            for px in 0..PANEL as i64 {
+                let idx = sample(px, py);
+                let mut c = RGBColor(20, 20, 24);
+                if at(Some(&vols.kidney), idx) {
+                    c = RGBColor(150, 130, 120);
+                }
+                if at(var, idx) {
+                    c = RGBColor(70, 140, 80);
+                }
+                if at(Some(&vols.tumor), idx) {
+                    c = RGBColor(210, 50, 50);
+                }
+                // Outlines: a pixel whose right or lower neighbour differs.
+                let edge = |d: Option<&Vec<u8>>| {
+                    let here = at(d, idx);
+                    here != at(d, sample(px + 1, py)) || here != at(d, sample(px, py + 1))
+                };
+                if edge(uni) {
+                    c = RGBColor(60, 120, 255);
+                }
+                if edge(var) {
+                    c = RGBColor(60, 230, 90);
+                }
+                root.draw_pixel((x0 as i32 + px as i32, y0 + py as i32), &c).map_err(|e| perr(path, e))?;
+            }
+        }
+        if text {
+            let style = ("sans-serif", 18).into_font().color(&BLACK);
+            root.draw_text(&format!("{title} (80 mm field)"), &style, (x0 as i32 + 10, 6)).map_err(|e| perr(path, e))?;
+        }
+    }
+    if text {
+        let style = ("sans-serif", 15).into_font().color(&BLACK);
+        root.draw_text(
+            "grey: kidney   red: tumor   green fill/outline: variable margin   blue outline: uniform margin",
+            &style,
+            (10, h as i32 - 24),
+        )
+        .map_err(|e| perr(path, e))?;
+    }
+    root.present().map_err(|e| perr(path, e))
+}
+
+/// Overall positive-margin risk against the growth iteration, both methods, log scale.
+pub fn risk_png(path: &Path, margins: &[GrowResult], alpha: f64) -> Result<(), OutputError> {
+    let text = fonts_available();
+    let root = BitMapBackend::new(path, (800, 500)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| perr(path, e))?;
+    let n_members = margins.iter().map(|m| m.n_members).max().unwrap_or(1).max(1);
+    let floor = 0.5 / n_members as f64;
+    let max_it = margins.iter().map(|m| m.log.len()).max().unwrap_or(1).max(2) as f64 - 1.0;
+    let mut chart = ChartBuilder::on(&root);
+    chart.margin(15);
+    if text {
+        chart.caption("overall positive-margin risk during growth", ("sans-serif", 20)).x_label_area_size(40).y_label_area_size(60);
+    }
+    let mut chart = chart.build_cartesian_2d(0f64..max_it.max(1.0), (floor * 0.8..1.2f64).log_scale()).map_err(|e| perr(path, e))?;
+    if text {
+        chart.configure_mesh().x_desc("iteration").y_desc("risk (fraction of ensemble)").draw().map_err(|e| perr(path, e))?;
+    }
+    let colour = |m: Method| if m == Method::Variable { RGBColor(30, 160, 60) } else { RGBColor(40, 90, 230) };
+    for m in margins {
+        let c = colour(m.method);
+        let pts: Vec<(f64, f64)> = m.log.iter().map(|l| (l.iteration as f64, l.risk.max(floor))).collect();
+        let series = chart.draw_series(LineSeries::new(pts.clone(), c.stroke_width(3))).map_err(|e| perr(path, e))?;
+        if text {
+            series.label(format!("{} margin", m.method)).legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(3)));
+        }
+        chart.draw_series(pts.iter().map(|&p| Circle::new(p, 3, c.filled()))).map_err(|e| perr(path, e))?;
+    }
+    let a = chart
+        .draw_series(LineSeries::new(vec![(0.0, alpha), (max_it.max(1.0), alpha)], RGBColor(200, 40, 40).stroke_width(2)))
+        .map_err(|e| perr(path, e))?;
+    if text {
+        a.label(format!("tolerance α = {alpha}")).legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RGBColor(200, 40, 40).stroke_width(2)));
+        chart.configure_series_labels().background_style(WHITE.mix(0.9)).border_style(BLACK).draw().map_err(|e| perr(path, e))?;
+    }
+    root.present().map_err(|e| perr(path, e))
+}

@@ -1,0 +1,348 @@
+//! Outputs of a run: metrics (the paper's Table II and more), the run directory (written
+//! atomically), `report.json`, CSVs, labelmaps, meshes and figures.
+
+pub mod figures;
+pub mod outdir;
+
+use std::path::Path;
+
+use serde::Serialize;
+
+use crate::config::Config;
+use crate::error::{OutputError, Result};
+use crate::margin::grow::{GrowResult, Method};
+use crate::margin::risk::point_risk;
+use crate::margin::Roi;
+use crate::math::Point3;
+use crate::mesh::{extract_surface, io as mesh_io, TriMesh};
+use crate::pipeline::{Case, CaseSource, PlanResult, RegistrationSummary, Timings};
+use crate::registration::target::{MeshTarget, Target};
+use crate::volume::resample::{grid_covering, resample_nearest, world_bbox};
+use crate::volume::seg::{write_seg_nrrd, SegmentOut};
+use crate::volume::{nifti_io, Geometry, Mask};
+pub use outdir::OutputDir;
+
+/// Metrics of one margin. Definitions are in the README ("Metrics").
+#[derive(Debug, Clone, Serialize)]
+pub struct MarginMetrics {
+    pub method: Method,
+    pub margin_voxels: usize,
+    pub margin_volume_cm3: f64,
+    pub kidney_in_margin_cm3: f64,
+    pub risk: f64,
+    pub risk_upper_95: f64,
+    pub hits: usize,
+    pub members: usize,
+    pub shell_mahalanobis_mean: f64,
+    pub shell_mahalanobis_std: f64,
+    pub thickness_min_mm: f64,
+    pub thickness_mean_mm: f64,
+    pub thickness_max_mm: f64,
+    pub iterations: usize,
+    pub growth_seconds: f64,
+}
+
+/// Outer surface of tumor ∪ margin with per-vertex local thickness and point risk.
+pub struct MarginSurface {
+    pub mesh: TriMesh,
+    pub thickness_mm: Vec<f64>,
+    pub point_risk: Vec<f64>,
+}
+
+fn solid_mask(roi: &Roi, margin: &[u8]) -> Mask {
+    Mask { geometry: roi.geometry.clone(), data: roi.tumor.iter().zip(margin).map(|(&t, &m)| t | m).collect() }
+}
+
+/// Tumor surface on the working grid.
+pub fn tumor_surface(roi: &Roi) -> TriMesh {
+    extract_surface(&Mask { geometry: roi.geometry.clone(), data: roi.tumor.clone() }, 5)
+}
+
+/// The margin's outer surface, its thickness (distance to the tumor surface) and point risk
+/// at every vertex.
+pub fn margin_surface(roi: &Roi, result: &GrowResult, tumor_target: &MeshTarget, plan: &PlanResult, config: &Config) -> MarginSurface {
+    let mesh = extract_surface(&solid_mask(roi, &result.margin), 5);
+    let thickness_mm = mesh.vertices.iter().map(|v| (tumor_target.closest(v).0 - v).norm()).collect();
+    let point_risk = mesh.vertices.iter().map(|v| point_risk(roi.mahalanobis_d2_point(&plan.model, v, config.margin.nearest_rule))).collect();
+    MarginSurface { mesh, thickness_mm, point_risk }
+}
+
+fn mean_std(v: &[f64]) -> (f64, f64) {
+    if v.is_empty() {
+        return (f64::NAN, f64::NAN);
+    }
+    let n = v.len() as f64;
+    let m = v.iter().sum::<f64>() / n;
+    let var = v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / n;
+    (m, var.sqrt())
+}
+
+pub fn metrics(roi: &Roi, r: &GrowResult, surface: &MarginSurface) -> MarginMetrics {
+    let vox = roi.voxel_volume_mm3();
+    let margin_voxels = r.margin.iter().filter(|&&m| m != 0).count();
+    let kidney_voxels = r.margin.iter().zip(&roi.kidney).filter(|(&m, &k)| m != 0 && k != 0).count();
+    let (mm, ms) = mean_std(&r.shell_mahalanobis);
+    let t = &surface.thickness_mm;
+    MarginMetrics {
+        method: r.method,
+        margin_voxels,
+        margin_volume_cm3: margin_voxels as f64 * vox / 1000.0,
+        kidney_in_margin_cm3: kidney_voxels as f64 * vox / 1000.0,
+        risk: r.risk,
+        risk_upper_95: r.risk_upper,
+        hits: r.hits,
+        members: r.n_members,
+        shell_mahalanobis_mean: mm,
+        shell_mahalanobis_std: ms,
+        thickness_min_mm: t.iter().copied().fold(f64::INFINITY, f64::min),
+        thickness_mean_mm: mean_std(t).0,
+        thickness_max_mm: t.iter().copied().fold(0.0, f64::max),
+        iterations: r.log.len().saturating_sub(1),
+        growth_seconds: r.seconds,
+    }
+}
+
+/// `report.json`.
+#[derive(Debug, Serialize)]
+pub struct Report<'a> {
+    pub tool: &'static str,
+    pub version: &'static str,
+    pub command: String,
+    pub seed: u64,
+    pub config: &'a Config,
+    pub case: &'a CaseSource,
+    pub grid: GridInfo,
+    pub registration: &'a RegistrationSummary,
+    pub timings: &'a Timings,
+    pub margins: &'a [MarginMetrics],
+    pub notes: Vec<String>,
+    pub files: Vec<String>,
+}
+
+#[derive(Debug, Serialize)]
+pub struct GridInfo {
+    pub spacing_mm: f64,
+    pub dims: [usize; 3],
+    pub origin_lps_mm: [f64; 3],
+    pub tumor_volume_cm3: f64,
+    pub output_dims: [usize; 3],
+}
+
+/// Notes a reader of the report must see.
+pub fn notes(reg: &RegistrationSummary, config: &Config) -> Vec<String> {
+    let mut n = Vec::new();
+    if reg.r2_error_on_perturbation > 0.5 {
+        n.push(format!(
+            "R² of the registration error on the starting perturbation is {:.2}: the ensemble spread mostly reflects where ICP stopped from each start (non-convergence), not registration uncertainty; tighten ICP convergence or reduce the perturbation.",
+            reg.r2_error_on_perturbation
+        ));
+    }
+    if reg.wrong_fits > 0 {
+        n.push(format!(
+            "{} of {} members are wrong fits (RMSE > {}× the expected √(nominal² + σ²)); they are {} the risk.",
+            reg.wrong_fits,
+            reg.members,
+            config.ensemble.wrong_fit_factor,
+            if reg.wrong_fits_excluded { "EXCLUDED from" } else { "kept in (conservative)" }
+        ));
+    }
+    if reg.members_converged < reg.members {
+        n.push(format!("{} of {} members did not converge within {} ICP iterations.", reg.members - reg.members_converged, reg.members, config.registration.icp.max_iterations));
+    }
+    n
+}
+
+/// Table II-style comparison for the terminal.
+pub fn comparison_table(ms: &[MarginMetrics], alpha: f64) -> String {
+    let mut s = String::new();
+    s.push_str(&format!("{:<44}", "metric"));
+    for m in ms {
+        s.push_str(&format!("{:>14}", m.method.to_string()));
+    }
+    s.push('\n');
+    let row = |s: &mut String, name: &str, f: &dyn Fn(&MarginMetrics) -> String| {
+        s.push_str(&format!("{name:<44}"));
+        for m in ms {
+            s.push_str(&format!("{:>14}", f(m)));
+        }
+        s.push('\n');
+    };
+    row(&mut s, "margin volume (cm³)", &|m| format!("{:.2}", m.margin_volume_cm3));
+    row(&mut s, "kidney tissue in margin (cm³)", &|m| format!("{:.2}", m.kidney_in_margin_cm3));
+    row(&mut s, &format!("positive-margin risk (α = {alpha})"), &|m| format!("{:.4}", m.risk));
+    row(&mut s, "  Wilson 95 % upper bound", &|m| format!("{:.4}", m.risk_upper_95));
+    row(&mut s, "final-shell Mahalanobis distance, mean", &|m| format!("{:.2}", m.shell_mahalanobis_mean));
+    row(&mut s, "final-shell Mahalanobis distance, std", &|m| format!("{:.2}", m.shell_mahalanobis_std));
+    row(&mut s, "thickness min / mean / max (mm)", &|m| format!("{:.1}/{:.1}/{:.1}", m.thickness_min_mm, m.thickness_mean_mm, m.thickness_max_mm));
+    row(&mut s, "growth iterations", &|m| m.iterations.to_string());
+    row(&mut s, "growth time (s)", &|m| format!("{:.2}", m.growth_seconds));
+    s
+}
+
+/// The output grid: the working grid's lattice extended to cover the kidney (when that stays
+/// below 40 M voxels), so Slicer shows the margin with its kidney.
+pub fn output_grid(case: &Case, roi: &Roi) -> Geometry {
+    let h = roi.spacing_mm;
+    let o = roi.geometry.origin();
+    let Some((klo, khi)) = world_bbox(&case.kidney) else { return roi.geometry.clone() };
+    let rc = roi.geometry.corner_points();
+    let (rlo, rhi) = (rc[0], rc[7]);
+    let mut lo = [0.0; 3];
+    let mut hi = [0.0; 3];
+    for a in 0..3 {
+        // Snap to the working lattice.
+        let l = klo[a].min(rlo[a]);
+        let u = khi[a].max(rhi[a]);
+        lo[a] = o[a] - ((o[a] - l) / h).ceil() * h;
+        hi[a] = u;
+    }
+    match grid_covering(Point3::from(lo), Point3::from(hi), h) {
+        Ok(g) if g.len() <= 40_000_000 => g,
+        _ => roi.geometry.clone(),
+    }
+}
+
+/// Paste a mask from the working grid into the (lattice-aligned) output grid.
+fn paste(roi: &Roi, data: &[u8], out: &Geometry) -> Vec<u8> {
+    let mut v = vec![0u8; out.len()];
+    let off = out.index_of(&roi.geometry.origin());
+    let off = [off[0].round() as i64, off[1].round() as i64, off[2].round() as i64];
+    let d = roi.geometry.dims;
+    for k in 0..d[2] {
+        for j in 0..d[1] {
+            for i in 0..d[0] {
+                let val = data[roi.geometry.linear(i, j, k)];
+                if val == 0 {
+                    continue;
+                }
+                let (a, b, c) = (i as i64 + off[0], j as i64 + off[1], k as i64 + off[2]);
+                if a >= 0 && b >= 0 && c >= 0 && (a as usize) < out.dims[0] && (b as usize) < out.dims[1] && (c as usize) < out.dims[2] {
+                    v[out.linear(a as usize, b as usize, c as usize)] = val;
+                }
+            }
+        }
+    }
+    v
+}
+
+/// Volumes on the output grid: kidney, tumor, and each margin.
+pub struct OutputVolumes {
+    pub geometry: Geometry,
+    pub kidney: Vec<u8>,
+    pub tumor: Vec<u8>,
+    pub margins: Vec<(Method, Vec<u8>)>,
+}
+
+pub fn output_volumes(case: &Case, plan: &PlanResult) -> OutputVolumes {
+    let g = output_grid(case, &plan.roi);
+    let kidney = resample_nearest(&case.kidney, &g).data;
+    let tumor = paste(&plan.roi, &plan.roi.tumor, &g);
+    let kidney = kidney.iter().zip(&tumor).map(|(&k, &t)| k & (t ^ 1)).collect();
+    let margins = plan.margins.iter().map(|m| (m.method, paste(&plan.roi, &m.margin, &g))).collect();
+    OutputVolumes { geometry: g, kidney, tumor, margins }
+}
+
+pub fn write_iterations_csv(path: &Path, margins: &[GrowResult]) -> std::result::Result<(), OutputError> {
+    let mut s = String::from("method,iteration,shell_voxels,margin_voxels,moved,risk,risk_upper\n");
+    for m in margins {
+        for l in &m.log {
+            s.push_str(&format!("{},{},{},{},{},{},{}\n", m.method, l.iteration, l.shell_voxels, l.margin_voxels, l.moved, l.risk, l.risk_upper));
+        }
+    }
+    std::fs::write(path, s).map_err(|e| OutputError::io(path, e))
+}
+
+fn margin_segment_name(m: Method) -> &'static str {
+    match m {
+        Method::Variable => "margin",
+        Method::Uniform => "uniform margin",
+    }
+}
+
+/// Write every output of a planning run into `dir` (a temporary directory that the caller
+/// commits). Returns the metrics and the file names written.
+pub fn write_run(dir: &OutputDir, case: &Case, plan: &PlanResult, config: &Config, command: &str) -> Result<(Vec<MarginMetrics>, Vec<String>)> {
+    let mut files = Vec::new();
+    let vols = output_volumes(case, plan);
+    // Segmentation for Slicer.
+    let colours = [[0.85, 0.55, 0.45], [0.9, 0.15, 0.15], [0.2, 0.8, 0.3], [0.25, 0.45, 0.95]];
+    let mut segs = vec![SegmentOut { name: "tumor", color: colours[1], mask: &vols.tumor }];
+    for (m, data) in &vols.margins {
+        segs.push(SegmentOut { name: margin_segment_name(*m), color: if *m == Method::Variable { colours[2] } else { colours[3] }, mask: data });
+    }
+    segs.push(SegmentOut { name: "kidney", color: colours[0], mask: &vols.kidney });
+    write_seg_nrrd(&dir.path("margin.seg.nrrd"), &vols.geometry, &segs)?;
+    files.push("margin.seg.nrrd".into());
+    // Labelmap: 1 kidney, 2 tumor, 3 margin (the first method grown).
+    let mut labels: Vec<u8> = vols.kidney.clone();
+    if let Some((_, m)) = vols.margins.first() {
+        for (l, &v) in labels.iter_mut().zip(m) {
+            if v != 0 {
+                *l = 3;
+            }
+        }
+    }
+    for (l, &t) in labels.iter_mut().zip(&vols.tumor) {
+        if t != 0 {
+            *l = 2;
+        }
+    }
+    nifti_io::write_labelmap(&dir.path("margin.nii.gz"), &vols.geometry, &labels)?;
+    files.push("margin.nii.gz".into());
+    // Meshes.
+    let tumor_mesh = tumor_surface(&plan.roi);
+    mesh_io::write_stl(&dir.path("tumor.stl"), &tumor_mesh)?;
+    files.push("tumor.stl".into());
+    let tumor_target = MeshTarget::new(&tumor_mesh)?;
+    let mut all_metrics = Vec::new();
+    let mut surfaces = Vec::new();
+    for r in &plan.margins {
+        let surf = margin_surface(&plan.roi, r, &tumor_target, plan, config);
+        let (stl, ply) = match r.method {
+            Method::Variable => ("margin.stl", "margin.ply"),
+            Method::Uniform => ("margin_uniform.stl", "margin_uniform.ply"),
+        };
+        mesh_io::write_stl(&dir.path(stl), &surf.mesh)?;
+        mesh_io::write_ply(&dir.path(ply), &surf.mesh, &[("thickness_mm", &surf.thickness_mm), ("point_risk", &surf.point_risk)])?;
+        files.push(stl.into());
+        files.push(ply.into());
+        all_metrics.push(metrics(&plan.roi, r, &surf));
+        surfaces.push(surf);
+    }
+    plan.ensemble.write_csv(&dir.path("ensemble.csv"))?;
+    files.push("ensemble.csv".into());
+    write_iterations_csv(&dir.path("iterations.csv"), &plan.margins)?;
+    files.push("iterations.csv".into());
+    crate::registration::io::write_transform(&dir.path("registration.json"), &plan.nominal.image_from_robot, "image_from_robot")?;
+    files.push("registration.json".into());
+    // Figures.
+    let centre = case.tumor_centre();
+    figures::slices_png(&dir.path("slices.png"), &vols, &centre)?;
+    files.push("slices.png".into());
+    figures::risk_png(&dir.path("risk.png"), &plan.margins, config.margin.alpha)?;
+    files.push("risk.png".into());
+    files.push("report.json".into());
+    let report = Report {
+        tool: "safemargin",
+        version: env!("CARGO_PKG_VERSION"),
+        command: command.to_string(),
+        seed: config.seed,
+        config,
+        case: &case.source,
+        grid: GridInfo {
+            spacing_mm: plan.roi.spacing_mm,
+            dims: plan.roi.geometry.dims,
+            origin_lps_mm: plan.roi.geometry.origin().coords.into(),
+            tumor_volume_cm3: plan.roi.tumor.iter().filter(|&&t| t != 0).count() as f64 * plan.roi.voxel_volume_mm3() / 1000.0,
+            output_dims: vols.geometry.dims,
+        },
+        registration: &plan.registration,
+        timings: &plan.timings,
+        margins: &all_metrics,
+        notes: notes(&plan.registration, config),
+        files: files.clone(),
+    };
+    let json = serde_json::to_string_pretty(&report).map_err(|e| OutputError::Other { path: dir.path("report.json"), msg: e.to_string() })?;
+    std::fs::write(dir.path("report.json"), json).map_err(|e| OutputError::io(dir.path("report.json"), e))?;
+    Ok((all_metrics, files))
+}
