@@ -81,11 +81,14 @@ fn finish(plan: &Plan, result: PlanResult, out: &Path, overwrite: bool, command:
 
 /// The built-in phantom end to end: procedural kidney with a 25 mm tumor, a simulated
 /// 553-point swab over half the exposed surface, registration, ensemble, both margins.
-pub fn demo(config: Config, out: &Path, overwrite: bool, progress: &dyn Progress, command: &str) -> Result<RunSummary> {
+///
+/// `case_seed` makes the phantom and its swab; `config.seed` the ensemble, so two runs with
+/// the same case seed and different seeds give independent ensembles of the same case.
+pub fn demo(config: Config, case_seed: u64, out: &Path, overwrite: bool, progress: &dyn Progress, command: &str) -> Result<RunSummary> {
     config.validate()?;
     let placement = TumorPlacement::default();
-    let case = Case::phantom(&placement, config.seed, config.surface.smoothing_iterations)?;
-    let swab = simulate_swab(&case.surface, &SwabOptions::default(), config.seed)?;
+    let case = Case::phantom(&placement, case_seed, config.surface.smoothing_iterations)?;
+    let swab = simulate_swab(&case.surface, &SwabOptions::default(), case_seed)?;
     let plan = Plan { case, swab_robot: swab.points_robot, guess: swab.initial_guess, config, truth: Some(swab.robot_from_image.inverse()) };
     // Validate output location before the expensive part.
     drop(OutputDir::create(out, overwrite)?);

@@ -28,6 +28,9 @@ enum Command {
     Demo {
         #[arg(long, default_value = "safemargin-demo")]
         out: PathBuf,
+        /// Seed of the phantom and its simulated swab (--seed drives the ensemble).
+        #[arg(long, default_value_t = 1)]
+        case_seed: u64,
         #[command(flatten)]
         common: Common,
     },
@@ -315,11 +318,11 @@ fn print_run(s: &app::RunSummary, json: bool, quiet: bool) -> anyhow::Result<()>
 fn run(cli: Cli) -> anyhow::Result<()> {
     let command_line = std::env::args().collect::<Vec<_>>().join(" ");
     match cli.command {
-        Command::Demo { out, common } => {
+        Command::Demo { out, case_seed, common } => {
             init_logging(common.quiet || common.json);
             let config = common.config()?;
             let bars = Bars { bar: Default::default(), hidden: common.quiet || common.json };
-            let s = app::demo(config, &out, common.overwrite, &bars, &command_line)?;
+            let s = app::demo(config, case_seed, &out, common.overwrite, &bars, &command_line)?;
             print_run(&s, common.json, common.quiet)
         }
         Command::Plan { segmentation, kidney_segment, tumor_segment, tumor_file, surface, swab, guess, truth, out, common } => {

@@ -88,3 +88,92 @@ pub fn register_nominal(
     }
     Ok(Nominal { image_from_robot: fit.transform, fit, starts_tried: starts.len(), best_start })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::phantom::{procedural_kidney, simulate_swab, SwabOptions, TumorPlacement};
+    use std::sync::OnceLock;
+
+    fn surface() -> &'static crate::mesh::TriMesh {
+        static S: OnceLock<crate::mesh::TriMesh> = OnceLock::new();
+        S.get_or_init(|| {
+            let c = procedural_kidney(&TumorPlacement::default(), 3).unwrap();
+            let organ = crate::volume::Mask { geometry: c.kidney.geometry.clone(), data: c.kidney.data.iter().zip(&c.tumor.data).map(|(&k, &t)| k | t).collect() };
+            crate::mesh::extract_surface(&organ, 10)
+        })
+    }
+
+    fn error_at(e: &Iso3, p: &Point3) -> f64 {
+        (e * p - p).norm()
+    }
+
+    #[test]
+    fn icp_recovers_a_known_transform_to_noise_level() {
+        let s = surface();
+        let swab = simulate_swab(s, &SwabOptions { noise_sd_mm: 0.5, ..Default::default() }, 3).unwrap();
+        let truth = swab.robot_from_image.inverse();
+        let c = centroid(&swab.points_robot.iter().map(|p| truth * p).collect::<Vec<_>>());
+        let mesh_target = MeshTarget::new(s).unwrap();
+        let (p, n) = target::downsample_vertices(s, None, 1);
+        let point_target = PointTarget::new(p, n).unwrap();
+        for (metric, tgt) in [(IcpMetric::PointToPlane, &mesh_target as &dyn Target), (IcpMetric::PointToPoint, &point_target as &dyn Target)] {
+            let opts = IcpOptions { metric, max_iterations: 200, ..Default::default() };
+            let r = register_nominal(&swab.points_robot, tgt, &swab.initial_guess, &opts, &NominalOptions::default()).unwrap();
+            assert!(r.fit.converged, "{metric}");
+            // Residual at the noise level (σ = 0.5 mm per axis → RMS distance to the surface ≈ 0.5 mm).
+            assert!(r.fit.rmse_mm < 0.8, "{metric}: rmse {}", r.fit.rmse_mm);
+            let e = r.image_from_robot * truth.inverse();
+            let (deg, _) = crate::math::magnitude(&e);
+            assert!(error_at(&e, &c) < 0.5, "{metric}: error at swab centroid {} mm", error_at(&e, &c));
+            assert!(deg < 1.0, "{metric}: rotation error {deg} deg");
+            // The guess was off by 5 deg / 5 mm: ICP improved on it by an order of magnitude.
+            assert!(error_at(&(swab.initial_guess * truth.inverse()), &c) > 3.0);
+        }
+    }
+
+    #[test]
+    fn a_swab_that_does_not_fit_and_a_tiny_swab_are_reported() {
+        let s = surface();
+        let target = MeshTarget::new(s).unwrap();
+        // Points on a plane far from the kidney shape.
+        let pts: Vec<Point3> = (0..200).map(|i| Point3::new((i % 20) as f64 * 3.0, (i / 20) as f64 * 3.0, 40.0 + ((i * 7919) % 13) as f64 * 2.0)).collect();
+        let e = register_nominal(&pts, &target, &Iso3::identity(), &IcpOptions::default(), &NominalOptions::default()).unwrap_err();
+        let msg = e.to_string();
+        assert!(matches!(e, RegistrationError::NoFit { .. }) && msg.contains("RMSE"), "{msg}");
+        let e = register_nominal(&pts[..5], &target, &Iso3::identity(), &IcpOptions::default(), &NominalOptions::default()).unwrap_err();
+        assert!(matches!(e, RegistrationError::TooFewPoints { got: 5, .. }), "{e}");
+    }
+
+    #[test]
+    fn serial_and_parallel_ensembles_agree_bit_for_bit_and_csv_round_trips() {
+        let s = surface();
+        let swab = simulate_swab(s, &SwabOptions::default(), 3).unwrap();
+        let truth = swab.robot_from_image.inverse();
+        let img: Vec<Point3> = swab.points_robot.iter().map(|p| truth * p).collect();
+        let target = MeshTarget::new(s).unwrap();
+        let opts = EnsembleOptions { n_registrations: 24, bootstrap: true, ..Default::default() };
+        let icp_opts = IcpOptions::default();
+        let a = ensemble::run(&img, &target, &opts, &icp_opts, 1.0, 42, true, None).unwrap();
+        let b = ensemble::run(&img, &target, &opts, &icp_opts, 1.0, 42, false, None).unwrap();
+        assert_eq!(a, b);
+        let c = ensemble::run(&img, &target, &opts, &icp_opts, 1.0, 43, true, None).unwrap();
+        assert_ne!(a.members[0].error, c.members[0].error, "another seed gives another ensemble");
+        // Errors are small after ICP even though starts were perturbed by up to 5 deg / 5 mm.
+        let cen = centroid(&img);
+        let max_start = a.members.iter().map(|m| m.perturbation[3..].iter().map(|v| v * v).sum::<f64>().sqrt()).fold(0.0, f64::max);
+        let max_err = a.members.iter().map(|m| error_at(&m.error, &cen)).fold(0.0, f64::max);
+        assert!(max_start > 3.0 && max_err < 1.5, "start offsets up to {max_start} mm, errors up to {max_err} mm");
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("ensemble.csv");
+        a.write_csv(&p).unwrap();
+        let back = Ensemble::read_csv(&p).unwrap();
+        assert_eq!(back.len(), a.len());
+        for (x, y) in back.members.iter().zip(&a.members) {
+            assert!((x.error.to_homogeneous() - y.error.to_homogeneous()).abs().max() < 1e-12);
+            assert_eq!((x.iterations, x.converged), (y.iterations, y.converged));
+        }
+        let bad = "r00,r01,r02,r10,r11,r12,r20,r21,r22,t0,t1,t2,rmse_mm,iterations,converged\n2,0,0,0,1,0,0,0,1,0,0,0,1,3,1\n";
+        assert!(Ensemble::parse_csv(bad, &p).unwrap_err().to_string().contains("rotation"));
+    }
+}

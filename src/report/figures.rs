@@ -39,14 +39,15 @@ const PANEL: u32 = 420;
 /// Axial, coronal and sagittal slices through `centre`: kidney grey, tumor red, variable
 /// margin outlined green, uniform margin outlined blue. Radiological display (patient right
 /// on the left of the image, anterior up on axial, superior up on coronal/sagittal).
-pub fn slices_png(path: &Path, vols: &OutputVolumes, centre: &Point3) -> Result<(), OutputError> {
+pub fn slices_png(path: &Path, vols: &OutputVolumes, centre: &Point3, tumor_radius_mm: f64) -> Result<(), OutputError> {
     let text = fonts_available();
     let w = PANEL * 3;
     let h = PANEL + if text { 60 } else { 0 };
     let root = BitMapBackend::new(path, (w, h)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| perr(path, e))?;
     let g = &vols.geometry;
-    let fov_mm = 80.0;
+    // Field of view: the tumor with 10 mm around it, so a millimetre margin is visible.
+    let fov_mm = (2.0 * (tumor_radius_mm + 10.0)).clamp(20.0, 200.0);
     let mm_per_px = fov_mm / PANEL as f64;
     // (title, horizontal axis, vertical axis (downwards on screen))
     let views: [(&str, Vector3, Vector3); 3] = [
@@ -95,7 +96,7 @@ pub fn slices_png(path: &Path, vols: &OutputVolumes, centre: &Point3) -> Result<
         }
         if text {
             let style = ("sans-serif", 18).into_font().color(&BLACK);
-            root.draw_text(&format!("{title} (80 mm field)"), &style, (x0 as i32 + 10, 6)).map_err(|e| perr(path, e))?;
+            root.draw_text(&format!("{title} ({fov_mm:.0} mm field)"), &style, (x0 as i32 + 10, 6)).map_err(|e| perr(path, e))?;
         }
     }
     if text {

@@ -317,7 +317,8 @@ pub fn write_run(dir: &OutputDir, case: &Case, plan: &PlanResult, config: &Confi
     files.push("registration.json".into());
     // Figures.
     let centre = case.tumor_centre();
-    figures::slices_png(&dir.path("slices.png"), &vols, &centre)?;
+    let tumor_radius = plan.roi.boundary_points.iter().map(|p| (p - centre).norm()).fold(0.0, f64::max);
+    figures::slices_png(&dir.path("slices.png"), &vols, &centre, tumor_radius)?;
     files.push("slices.png".into());
     figures::risk_png(&dir.path("risk.png"), &plan.margins, config.margin.alpha)?;
     files.push("risk.png".into());

@@ -1,0 +1,337 @@
+//! End-to-end tests of the `safemargin` binary: demo, phantom → plan on the shipped real
+//! kidney, out-of-sample check, files re-read by independent Python readers, and bad input.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::sync::OnceLock;
+
+use serde_json::Value;
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_safemargin"))
+}
+
+fn run(args: &[&str]) -> Output {
+    bin().args(args).output().expect("spawn safemargin")
+}
+
+fn ok(args: &[&str]) -> String {
+    let o = run(args);
+    assert!(o.status.success(), "safemargin {args:?} failed:\nstdout: {}\nstderr: {}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+/// Runs a command that must fail; returns stderr.
+fn fails(args: &[&str]) -> String {
+    let o = run(args);
+    let err = String::from_utf8_lossy(&o.stderr).into_owned();
+    assert!(!o.status.success(), "safemargin {args:?} should have failed; stdout {}", String::from_utf8_lossy(&o.stdout));
+    assert!(!err.contains("panicked"), "panic on {args:?}: {err}");
+    err
+}
+
+fn shared(rel: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/kidney_phantom").join(rel)
+}
+
+fn python() -> PathBuf {
+    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("target/pyenv/bin/python");
+    if !p.exists() {
+        let st = Command::new(Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/setup-python.sh")).status().expect("run scripts/setup-python.sh");
+        assert!(st.success(), "scripts/setup-python.sh failed");
+    }
+    p
+}
+
+fn py_info(file: &Path) -> Value {
+    let o = Command::new(python()).arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/interop/volume_info.py")).arg(file).output().unwrap();
+    assert!(o.status.success(), "python reader failed on {}: {}", file.display(), String::from_utf8_lossy(&o.stderr));
+    serde_json::from_slice(&o.stdout).unwrap()
+}
+
+fn tmp() -> &'static Path {
+    static T: OnceLock<tempfile::TempDir> = OnceLock::new();
+    T.get_or_init(|| tempfile::tempdir().unwrap()).path()
+}
+
+/// A phantom case made once: the procedural kidney, its swab, guess and truth.
+fn phantom_case() -> &'static Path {
+    static P: OnceLock<PathBuf> = OnceLock::new();
+    P.get_or_init(|| {
+        let out = tmp().join("case");
+        ok(&["phantom", "--out", out.to_str().unwrap(), "--seed", "2"]);
+        out
+    })
+}
+
+fn report(dir: &Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(dir.join("report.json")).unwrap()).unwrap()
+}
+
+#[test]
+fn demo_prints_the_comparison_and_keeps_the_tolerance() {
+    let out = tmp().join("demo");
+    let stdout = ok(&["demo", "--out", out.to_str().unwrap(), "--nr", "400", "--alpha", "0.05", "--quiet"]);
+    for row in ["margin volume (cm³)", "kidney tissue in margin", "positive-margin risk", "variable", "uniform"] {
+        assert!(stdout.contains(row), "missing '{row}' in:\n{stdout}");
+    }
+    let r = report(&out);
+    let margins = r["margins"].as_array().unwrap();
+    assert_eq!(margins.len(), 2);
+    for m in margins {
+        assert!(m["risk"].as_f64().unwrap() <= 0.05);
+        assert!(m["margin_volume_cm3"].as_f64().unwrap() > 0.0);
+        assert!(m["thickness_max_mm"].as_f64().unwrap() >= m["thickness_mean_mm"].as_f64().unwrap());
+    }
+    assert_eq!(r["registration"]["members"].as_u64(), Some(400));
+    for f in ["margin.seg.nrrd", "margin.nii.gz", "tumor.stl", "margin.stl", "margin.ply", "ensemble.csv", "iterations.csv", "slices.png", "risk.png"] {
+        assert!(out.join(f).metadata().unwrap().len() > 0, "{f}");
+    }
+    let ens = std::fs::read_to_string(out.join("ensemble.csv")).unwrap();
+    assert!(ens.starts_with("r00,r01,r02,r10,r11,r12,r20,r21,r22,t0,t1,t2,rmse_mm,iterations,converged\n"));
+    assert_eq!(ens.lines().count(), 401);
+    // --json summary, same numbers as the report.
+    let out2 = tmp().join("demo-json");
+    let j: Value = serde_json::from_str(&ok(&["demo", "--out", out2.to_str().unwrap(), "--nr", "400", "--alpha", "0.05", "--json"])).unwrap();
+    assert_eq!(j["margins"][0]["margin_voxels"], margins[0]["margin_voxels"], "same seed, same margin");
+}
+
+#[test]
+fn out_of_sample_risk_stays_within_binomial_noise() {
+    let (nr, alpha) = (1000usize, 0.05f64);
+    let a = tmp().join("oos-a");
+    let b = tmp().join("oos-b");
+    let nrs = nr.to_string();
+    let al = alpha.to_string();
+    ok(&["demo", "--out", a.to_str().unwrap(), "--seed", "11", "--nr", &nrs, "--alpha", &al, "--methods", "variable", "--quiet"]);
+    ok(&["demo", "--out", b.to_str().unwrap(), "--seed", "12", "--nr", &nrs, "--alpha", &al, "--methods", "variable", "--quiet"]);
+    let j: Value = serde_json::from_str(&ok(&["check", a.to_str().unwrap(), "--ensemble", b.join("ensemble.csv").to_str().unwrap(), "--json"])).unwrap();
+    let risk = j["risk"].as_f64().unwrap();
+    let limit = alpha + 3.0 * (alpha * (1.0 - alpha) / nr as f64).sqrt();
+    assert_eq!(j["members"].as_u64(), Some(nr as u64));
+    assert!(risk <= limit, "out-of-sample risk {risk} > {limit}");
+    // Checked against its own ensemble the margin reproduces its in-sample risk exactly.
+    let own: Value = serde_json::from_str(&ok(&["check", a.to_str().unwrap(), "--ensemble", a.join("ensemble.csv").to_str().unwrap(), "--json"])).unwrap();
+    assert_eq!(own["risk"].as_f64().unwrap(), report(&a)["margins"][0]["risk"].as_f64().unwrap());
+}
+
+#[test]
+fn shipped_segmentation_geometry_matches_pynrrd() {
+    let path = shared("Kidney_Segmentation.seg.nrrd");
+    let seg = safemargin::volume::seg::Segmentation::load(&path).unwrap();
+    let py = py_info(&path);
+    let g = seg.geometry();
+    assert_eq!(py["sizes"], serde_json::json!([512, 512, 324]));
+    assert_eq!(g.dims, [512, 512, 324]);
+    let d = g.directions();
+    for c in 0..3 {
+        for r in 0..3 {
+            assert_eq!(d[(r, c)], py["space_directions"][c][r].as_f64().unwrap());
+        }
+    }
+    let o = g.origin();
+    for a in 0..3 {
+        assert_eq!(o[a], py["space_origin"][a].as_f64().unwrap());
+    }
+    assert_eq!(seg.segments[0].name, py["segments"][0]["name"].as_str().unwrap());
+    let kidney = seg.mask(&safemargin::volume::seg::SegmentSelector::Name("right kidney".into())).unwrap();
+    assert_eq!(kidney.count() as u64, py["counts"]["0"]["1"].as_u64().unwrap());
+    assert!((g.spacing_mm()[0] - 0.509765625).abs() < 1e-12 && g.spacing_mm()[2] == 1.0);
+}
+
+#[test]
+fn real_kidney_with_implanted_tumor_end_to_end() {
+    let case = tmp().join("real-case");
+    let kidney = shared("Kidney_Segmentation.seg.nrrd");
+    let s = ok(&["phantom", "--kidney-from", kidney.to_str().unwrap(), "--kidney-segment", "right kidney", "--tumor-diameter", "25", "--out", case.to_str().unwrap(), "--seed", "5", "--json"]);
+    let s: Value = serde_json::from_str(&s).unwrap();
+    let tv = s["tumor_volume_cm3"].as_f64().unwrap();
+    assert!((tv - 8.18).abs() < 0.8, "25 mm tumor volume {tv} cm3");
+    // The written case reloads in pynrrd with the input's geometry and both segments.
+    let py = py_info(&case.join("phantom.seg.nrrd"));
+    let src = py_info(&kidney);
+    assert_eq!(py["space_origin"], src["space_origin"]);
+    assert_eq!(py["space_directions"].as_array().unwrap().last(), src["space_directions"].as_array().unwrap().last());
+    let names: Vec<&str> = py["segments"].as_array().unwrap().iter().map(|s| s["name"].as_str().unwrap()).collect();
+    assert_eq!(names, ["kidney", "tumor"]);
+
+    let out = tmp().join("real-run");
+    let c = |f: &str| case.join(f).to_str().unwrap().to_string();
+    let stdout = ok(&[
+        "plan", "--segmentation", &c("phantom.seg.nrrd"), "--swab", &c("swab.csv"), "--guess", &c("initial_guess.json"), "--truth", &c("ground_truth.json"),
+        "--out", out.to_str().unwrap(), "--nr", "300", "--alpha", "0.05", "--quiet",
+    ]);
+    assert!(stdout.contains("ground truth"), "{stdout}");
+    let r = report(&out);
+    assert!(r["registration"]["nominal_rmse_mm"].as_f64().unwrap() < 1.5);
+    assert!(r["registration"]["true_error_at_tumor_mm"].as_f64().unwrap() < 1.5);
+    for m in r["margins"].as_array().unwrap() {
+        assert!(m["risk"].as_f64().unwrap() <= 0.05);
+    }
+    // Outputs reload in pynrrd / nibabel with LPS geometry and the segment names.
+    let py = py_info(&out.join("margin.seg.nrrd"));
+    assert_eq!(py["space"], "left-posterior-superior");
+    let names: Vec<&str> = py["segments"].as_array().unwrap().iter().map(|s| s["name"].as_str().unwrap()).collect();
+    assert_eq!(names, ["tumor", "margin", "uniform margin", "kidney"]);
+    let ours = safemargin::volume::seg::Segmentation::load(&out.join("margin.seg.nrrd")).unwrap();
+    for (a, v) in py["space_origin"].as_array().unwrap().iter().enumerate() {
+        assert!((v.as_f64().unwrap() - ours.geometry().origin()[a]).abs() < 1e-9);
+    }
+    let margin_voxels = r["margins"][0]["margin_voxels"].as_u64().unwrap();
+    let seg0 = &py["segments"][1];
+    let layer = seg0["layer"].as_u64().unwrap().to_string();
+    let label = seg0["label"].as_u64().unwrap().to_string();
+    assert_eq!(py["counts"][&layer][&label].as_u64().unwrap(), margin_voxels, "margin voxels in the file = reported");
+    let nii = py_info(&out.join("margin.nii.gz"));
+    assert_eq!(nii["counts"]["3"].as_u64().unwrap(), margin_voxels);
+    // NIfTI affine is RAS: x and y flipped relative to our LPS origin.
+    assert!((nii["affine_ras"][0][3].as_f64().unwrap() + ours.geometry().origin().x).abs() < 1e-3);
+}
+
+/// A phantom case with one file replaced.
+fn case_copy(name: &str, edit: impl Fn(&Path)) -> PathBuf {
+    let dst = tmp().join(name);
+    std::fs::create_dir_all(&dst).unwrap();
+    for e in std::fs::read_dir(phantom_case()).unwrap() {
+        let e = e.unwrap();
+        std::fs::copy(e.path(), dst.join(e.file_name())).unwrap();
+    }
+    edit(&dst);
+    dst
+}
+
+fn plan_args(case: &Path, out: &Path) -> Vec<String> {
+    let c = |f: &str| case.join(f).to_str().unwrap().to_string();
+    vec!["plan".into(), "--segmentation".into(), c("phantom.seg.nrrd"), "--swab".into(), c("swab.csv"), "--guess".into(), c("initial_guess.json"), "--out".into(), out.to_str().unwrap().into(), "--nr".into(), "50".into(), "--alpha".into(), "0.1".into(), "--quiet".into()]
+}
+
+fn plan_fails(case: &Path, extra: &[&str], expect: &[&str]) {
+    let out = tmp().join(format!("out-{}", case.file_name().unwrap().to_str().unwrap()));
+    let mut args = plan_args(case, &out);
+    // Flags given in `extra` replace the defaults.
+    for flag in extra.iter().filter(|a| a.starts_with("--")) {
+        if let Some(i) = args.iter().position(|a| a == flag) {
+            args.drain(i..i + 2);
+        }
+    }
+    args.extend(extra.iter().map(|s| s.to_string()));
+    let a: Vec<&str> = args.iter().map(|s| s.as_str()).collect();
+    let err = fails(&a);
+    for e in expect {
+        assert!(err.contains(e), "expected '{e}' in: {err}");
+    }
+    assert!(!out.exists(), "no output directory after a failure");
+    let partial = std::fs::read_dir(tmp()).unwrap().filter(|e| e.as_ref().unwrap().file_name().to_string_lossy().starts_with(".safemargin-partial")).count();
+    assert_eq!(partial, 0, "no partial directory left behind");
+}
+
+fn rewrite_nrrd(dir: &Path, f: impl Fn(Vec<u8>) -> Vec<u8>) {
+    let p = dir.join("phantom.seg.nrrd");
+    let b = std::fs::read(&p).unwrap();
+    std::fs::write(&p, f(b)).unwrap();
+}
+
+fn header_end(b: &[u8]) -> usize {
+    b.windows(2).position(|w| w == b"\n\n").unwrap() + 2
+}
+
+#[test]
+fn bad_segmentations_are_reported_clearly() {
+    let c = case_copy("missing-seg", |_| {});
+    plan_fails(&c, &["--kidney-segment", "liver"], &["liver", "phantom.seg.nrrd", "kidney"]);
+    let c = case_copy("corrupt-gzip", |d| rewrite_nrrd(d, |mut b| {
+        let h = header_end(&b);
+        let mid = h + (b.len() - h) / 2;
+        for x in &mut b[mid..mid + 64] {
+            *x ^= 0x5a;
+        }
+        b
+    }));
+    plan_fails(&c, &[], &["phantom.seg.nrrd", "payload"]);
+    let c = case_copy("truncated", |d| rewrite_nrrd(d, |b| b[..b.len() * 2 / 3].to_vec()));
+    plan_fails(&c, &[], &["phantom.seg.nrrd"]);
+    let c = case_copy("size-mismatch", |d| rewrite_nrrd(d, |b| {
+        let h = header_end(&b);
+        let text = String::from_utf8(b[..h].to_vec()).unwrap();
+        let line = text.lines().find(|l| l.starts_with("sizes:")).unwrap().to_string();
+        let mut parts: Vec<String> = line.split_whitespace().map(String::from).collect();
+        let last = parts.len() - 1;
+        parts[last] = (parts[last].parse::<usize>().unwrap() + 7).to_string();
+        let mut out = text.replace(&line, &parts.join(" ")).into_bytes();
+        out.extend_from_slice(&b[h..]);
+        out
+    }));
+    plan_fails(&c, &[], &["phantom.seg.nrrd", "truncated"]);
+}
+
+#[test]
+fn empty_and_edge_touching_tumors_are_rejected() {
+    use safemargin::volume::seg::{write_seg_nrrd, SegmentOut, Segmentation, SegmentSelector};
+    let src = Segmentation::load(&phantom_case().join("phantom.seg.nrrd")).unwrap();
+    let g = src.geometry().clone();
+    let kidney = src.mask(&SegmentSelector::Name("kidney".into())).unwrap();
+    let empty = vec![0u8; g.len()];
+    let c = case_copy("empty-tumor", |d| {
+        write_seg_nrrd(&d.join("phantom.seg.nrrd"), &g, &[SegmentOut { name: "kidney", color: [1.0, 0.0, 0.0], mask: &kidney.data }, SegmentOut { name: "tumor", color: [0.0, 1.0, 0.0], mask: &empty }]).unwrap();
+    });
+    plan_fails(&c, &[], &["tumor", "empty"]);
+    let mut edge = vec![0u8; g.len()];
+    for j in 10..20 {
+        for k in 10..20 {
+            edge[g.linear(0, j, k)] = 1;
+            edge[g.linear(1, j, k)] = 1;
+        }
+    }
+    let c = case_copy("edge-tumor", |d| {
+        write_seg_nrrd(&d.join("phantom.seg.nrrd"), &g, &[SegmentOut { name: "kidney", color: [1.0, 0.0, 0.0], mask: &kidney.data }, SegmentOut { name: "tumor", color: [0.0, 1.0, 0.0], mask: &edge }]).unwrap();
+    });
+    plan_fails(&c, &[], &["image edge"]);
+}
+
+#[test]
+fn bad_swabs_are_reported_clearly() {
+    let c = case_copy("nan-swab", |d| {
+        let s = std::fs::read_to_string(d.join("swab.csv")).unwrap();
+        let mut lines: Vec<String> = s.lines().map(String::from).collect();
+        lines[7] = "1.0,NaN,2.0".into();
+        std::fs::write(d.join("swab.csv"), lines.join("\n")).unwrap();
+    });
+    plan_fails(&c, &[], &["swab.csv:8", "finite"]);
+    let c = case_copy("text-swab", |d| {
+        let s = std::fs::read_to_string(d.join("swab.csv")).unwrap();
+        std::fs::write(d.join("swab.csv"), s.replacen('\n', "\n1.0,abc,2.0\n", 1)).unwrap();
+    });
+    plan_fails(&c, &[], &["swab.csv:2", "abc"]);
+    let c = case_copy("few-swab", |d| {
+        let s = std::fs::read_to_string(d.join("swab.csv")).unwrap();
+        std::fs::write(d.join("swab.csv"), s.lines().take(6).collect::<Vec<_>>().join("\n")).unwrap();
+    });
+    plan_fails(&c, &[], &["too few swab points", "5"]);
+    let c = case_copy("misfit-swab", |d| {
+        let mut s = String::from("x,y,z\n");
+        for i in 0..300 {
+            s.push_str(&format!("{},{},{}\n", (i % 20) as f64 * 6.0, (i / 20) as f64 * 6.0, ((i * 37) % 11) as f64 * 5.0));
+        }
+        std::fs::write(d.join("swab.csv"), s).unwrap();
+    });
+    plan_fails(&c, &[], &["does not fit", "RMSE"]);
+}
+
+#[test]
+fn bad_parameters_and_unwritable_output_are_reported() {
+    let c = phantom_case();
+    plan_fails(c, &["--alpha", "1.5"], &["margin.alpha", "1.5"]);
+    plan_fails(c, &["--alpha", "0"], &["margin.alpha"]);
+    plan_fails(c, &["--nr", "0"], &["ensemble.n_registrations", "0"]);
+    // An output path below a regular file cannot be created (root ignores permission bits).
+    let file = tmp().join("a-file");
+    std::fs::write(&file, "x").unwrap();
+    let args = plan_args(c, &file.join("run"));
+    let a: Vec<&str> = args.iter().map(|s| s.as_str()).collect();
+    let err = fails(&a);
+    assert!(err.contains("a-file"), "{err}");
+    // Unknown config keys are errors naming the key.
+    let cfg = tmp().join("bad.yaml");
+    std::fs::write(&cfg, "margin:\n  alpah: 0.1\n").unwrap();
+    plan_fails(c, &["--config", cfg.to_str().unwrap()], &["alpah", "bad.yaml"]);
+}
