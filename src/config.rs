@@ -311,3 +311,17 @@ mod tests {
         assert!(c.validate().unwrap_err().to_string().contains("ensemble.n_registrations"));
     }
 }
+
+#[cfg(test)]
+mod file_tests {
+    use super::*;
+
+    #[test]
+    fn shipped_config_files_parse_and_advanced_equals_the_defaults() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("config");
+        let adv = Config::load(&dir.join("advanced.yaml")).unwrap();
+        assert_eq!(adv, Config::default(), "config/advanced.yaml must list the defaults");
+        let d = Config::load(&dir.join("default.yaml")).unwrap();
+        d.validate().unwrap();
+    }
+}

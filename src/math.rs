@@ -17,8 +17,16 @@ pub type Matrix4 = nalgebra::Matrix4<f64>;
 pub type Iso3 = nalgebra::Isometry3<f64>;
 pub type UnitQuat = nalgebra::UnitQuaternion<f64>;
 
-/// Rigid transform from Euler-style rotation vector (radians, applied as a rotation vector)
-/// and translation, rotating about `center` rather than the origin.
+/// Rigid transform from a rotation vector (radians) and a translation, rotating about
+/// `center` rather than the origin: x' = R (x − c) + c + t.
+///
+/// ```
+/// use safemargin::math::{rigid_about, Point3, Vector3};
+/// let c = Point3::new(10.0, 0.0, 0.0);
+/// let t = rigid_about(&c, &Vector3::new(0.0, 0.0, std::f64::consts::FRAC_PI_2), &Vector3::zeros());
+/// assert!((t * c - c).norm() < 1e-12);                       // the centre stays put
+/// assert!((t * Point3::new(11.0, 0.0, 0.0) - Point3::new(10.0, 1.0, 0.0)).norm() < 1e-12);
+/// ```
 pub fn rigid_about(center: &Point3, rotvec: &Vector3, translation: &Vector3) -> Iso3 {
     let r = UnitQuat::from_scaled_axis(*rotvec);
     // x' = R (x - c) + c + t

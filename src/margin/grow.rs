@@ -412,6 +412,24 @@ mod tests {
     }
 
     #[test]
+    fn mahalanobis_nearest_rule_needs_less_margin_than_euclidean_nearest_under_anisotropic_error() {
+        // The brief's synthetic case: error sd (0.5, 0.5, 2) mm, 8 mm tumor, alpha = 0.01.
+        let roi = ball_roi(4.0, 0.4, 16.0);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(21);
+        let (a, b) = (Normal::new(0.0, 0.5).unwrap(), Normal::new(0.0, 2.0).unwrap());
+        let ts: Vec<Vector3> = (0..2000).map(|_| Vector3::new(a.sample(&mut rng), a.sample(&mut rng), b.sample(&mut rng))).collect();
+        let model = translations(&ts);
+        let vol = |rule| {
+            let r = grow(&roi, &model, Method::Variable, &GrowOptions { alpha: 0.01, nearest_rule: rule, ..Default::default() }, None).unwrap();
+            assert!(r.risk <= 0.01);
+            r.margin.iter().filter(|&&m| m != 0).count() as f64
+        };
+        let (m, e) = (vol(NearestRule::Mahalanobis), vol(NearestRule::Euclidean));
+        eprintln!("synthetic anisotropic case: Mahalanobis-nearest {m} voxels, Euclidean-nearest {e} voxels ({:.0} % less)", 100.0 * (1.0 - m / e));
+        assert!(m < 0.9 * e, "Mahalanobis-nearest {m} vs Euclidean-nearest {e}");
+    }
+
+    #[test]
     fn fast_overall_risk_equals_brute_force() {
         let roi = ball_roi(4.0, 0.4, 5.0);
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);

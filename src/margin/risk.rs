@@ -139,6 +139,14 @@ impl RiskModel {
 }
 
 /// 1 − F_χ²₃(d²): the point risk for a squared Mahalanobis distance.
+///
+/// ```
+/// use safemargin::margin::risk::point_risk;
+/// // d² = 11.34 is the 99 % quantile of χ²₃.
+/// assert!((point_risk(11.344_866_730) - 0.01).abs() < 1e-8);
+/// // Rank by d² itself: far away the risk underflows to 0 and would tie.
+/// assert_eq!(point_risk(2000.0), 0.0);
+/// ```
 pub fn point_risk(d2: f64) -> f64 {
     match ChiSquared::new(3.0) {
         Ok(c) => c.sf(d2.max(0.0)),
@@ -147,6 +155,13 @@ pub fn point_risk(d2: f64) -> f64 {
 }
 
 /// Wilson score interval upper bound (95 %, z = 1.96) for `k` hits in `n` trials.
+///
+/// ```
+/// use safemargin::margin::risk::wilson_upper;
+/// // 25 of 2500 members hit: the estimate is 1 %, the 95 % upper bound about 1.47 %.
+/// let u = wilson_upper(25, 2500);
+/// assert!(u > 0.0145 && u < 0.0150, "{u}");
+/// ```
 pub fn wilson_upper(k: usize, n: usize) -> f64 {
     if n == 0 {
         return 1.0;

@@ -1,0 +1,40 @@
+# safemargin — every configuration key with its default. All keys are optional; unknown
+# keys are errors. Command-line flags override the file; --preset paper is applied first.
+seed: 1                        # master seed (ensemble draws, target downsampling)
+grid:
+  spacing_mm: 0.4              # isotropic working grid around the tumor (mm), [0.05, 5]
+  roi_padding_mm: 15.0         # grid extent beyond the tumor's bounding box (mm)
+surface:
+  smoothing_iterations: 10     # Taubin smoothing of the extracted kidney surface
+registration:
+  icp:
+    metric: point_to_plane     # point_to_plane (closest point on the mesh) | point_to_point (paper)
+    max_iterations: 60
+    tol_rotation_rad: 0.0001   # converged when an update rotates less than this ...
+    tol_translation_mm: 0.001  # ... and translates less than this,
+    tol_rmse_relative: 0.00001 # or when the RMSE changes by less than this fraction
+    max_correspondence_mm: null  # ignore correspondences farther than this (null: keep all)
+  nominal:
+    start_rotations_deg: [10.0, 20.0]  # multi-start offsets about each axis, both signs
+    max_fit_rmse_mm: 3.0       # registration fails above this RMSE
+    min_points: 20             # fewest swab points accepted
+  target_points:               # point_to_point only: random target vertices (both null: all)
+    count: null
+    fraction: null
+ensemble:
+  n_registrations: 2000        # Nr, [1, 1000000]
+  noise_sd_mm: 1.0             # fresh N(0, sigma^2 I) noise added to every swab point
+  bootstrap: false             # resample the swab points with replacement per member
+  perturb_rotation_deg: [5.0, 5.0, 5.0]    # start perturbation half-ranges (rotation vector)
+  perturb_translation_mm: [5.0, 5.0, 5.0]  # ... and translation, about the swab centroid
+  wrong_fit_factor: 1.5        # wrong fit: RMSE > factor * sqrt(nominal^2 + sigma^2)
+margin:
+  alpha: 0.01                  # risk tolerance, (0, 1)
+  f_max: 0.8                   # largest fraction moved per iteration, (0, 1]
+  stop_on_upper_bound: false   # stop on the Wilson 95 % upper bound instead of the estimate
+  corners: false               # test the 8 voxel corners instead of the centre
+  nearest_rule: mahalanobis    # mahalanobis (nearest in Mahalanobis distance) | euclidean (paper)
+  transfer_base: at_risk       # at_risk (voxels that can hit) | shell (paper)
+  max_iterations: 5000
+  exclude_wrong_fits: false    # true: leave wrong-fit members out of the risk (stated in the report)
+  methods: both                # variable | uniform | both

@@ -1,0 +1,8 @@
+#!/usr/bin/env bash
+# The one command that runs all tests: installs the Python interop environment (pynrrd,
+# nibabel) into target/pyenv, then runs every Rust test (unit, integration, doc) in release
+# mode (the end-to-end tests run the real pipeline).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+./scripts/setup-python.sh
+cargo test --release
