@@ -335,3 +335,50 @@ fn bad_parameters_and_unwritable_output_are_reported() {
     std::fs::write(&cfg, "margin:\n  alpah: 0.1\n").unwrap();
     plan_fails(c, &["--config", cfg.to_str().unwrap()], &["alpah", "bad.yaml"]);
 }
+
+#[test]
+fn plan_accepts_a_nifti_labelmap_a_separate_tumor_file_and_an_stl_surface() {
+    use safemargin::volume::seg::{write_seg_nrrd, SegmentOut, Segmentation, SegmentSelector};
+    let case = phantom_case();
+    let src = Segmentation::load(&case.join("phantom.seg.nrrd")).unwrap();
+    let g = src.geometry().clone();
+    let kidney = src.mask(&SegmentSelector::Name("kidney".into())).unwrap();
+    let tumor = src.mask(&SegmentSelector::Name("tumor".into())).unwrap();
+    let dir = tmp().join("formats");
+    std::fs::create_dir_all(&dir).unwrap();
+    // NIfTI labelmap: kidney 1, tumor 2 (RAS on disk, converted back to LPS on read).
+    let labels: Vec<u8> = kidney.data.iter().zip(&tumor.data).map(|(&k, &t)| if t != 0 { 2 } else { k }).collect();
+    let nii = dir.join("labels.nii.gz");
+    safemargin::volume::nifti_io::write_labelmap(&nii, &g, &labels).unwrap();
+    // Tumor alone in a second file.
+    let tumor_file = dir.join("tumor_only.seg.nrrd");
+    write_seg_nrrd(&tumor_file, &g, &[SegmentOut { name: "lesion", color: [1.0, 0.0, 0.0], mask: &tumor.data }]).unwrap();
+    let c = |f: &str| case.join(f).to_str().unwrap().to_string();
+    let common = ["--swab", &c("swab.csv"), "--guess", &c("initial_guess.json"), "--nr", "100", "--alpha", "0.1", "--quiet", "--methods", "variable", "--json"];
+    let run_json = |extra: &[&str], out: &str| -> Value {
+        let out = dir.join(out);
+        let mut a: Vec<&str> = vec!["plan", "--out", out.to_str().unwrap()];
+        a.extend_from_slice(extra);
+        a.extend_from_slice(&common);
+        serde_json::from_str(&ok(&a)).unwrap()
+    };
+    let from_nifti = run_json(&["--segmentation", nii.to_str().unwrap(), "--kidney-segment", "1", "--tumor-segment", "2"], "nii");
+    let from_seg = run_json(&["--segmentation", &c("phantom.seg.nrrd")], "seg");
+    let from_two = run_json(&["--segmentation", &c("phantom.seg.nrrd"), "--tumor-file", tumor_file.to_str().unwrap(), "--tumor-segment", "lesion"], "two");
+    let with_stl = run_json(&["--segmentation", &c("phantom.seg.nrrd"), "--surface", &c("kidney_surface.stl")], "stl");
+    // Same masks from three encodings. The tumor in a second file gives the same margin voxel
+    // for voxel; NIfTI stores its affine in float32, so that geometry (and the margin) differ
+    // slightly.
+    let voxels = |v: &Value| v["margins"][0]["margin_voxels"].as_u64().unwrap() as f64;
+    assert_eq!(voxels(&from_two), voxels(&from_seg));
+    assert!((voxels(&from_nifti) / voxels(&from_seg) - 1.0).abs() < 0.03, "{} vs {}", voxels(&from_nifti), voxels(&from_seg));
+    let nii_vol = safemargin::volume::seg::Segmentation::load(&nii).unwrap();
+    assert!((nii_vol.geometry().world_from_index - g.world_from_index).abs().max() < 1e-4);
+    assert_eq!(nii_vol.mask(&SegmentSelector::Label(2)).unwrap().data, tumor.data);
+    assert!(with_stl["margins"][0]["risk"].as_f64().unwrap() <= 0.1);
+    assert!(with_stl["registration"]["nominal_rmse_mm"].as_f64().unwrap() < 1.5);
+    // A missing label value in a plain labelmap names the labels that exist.
+    let out = dir.join("bad");
+    let err = fails(&["plan", "--out", out.to_str().unwrap(), "--segmentation", nii.to_str().unwrap(), "--kidney-segment", "1", "--tumor-segment", "7", "--swab", &c("swab.csv"), "--guess", &c("initial_guess.json")]);
+    assert!(err.contains("label 7") && err.contains("label 2"), "{err}");
+}
