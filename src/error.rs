@@ -81,6 +81,19 @@ pub enum OutputError {
     Other { path: PathBuf, msg: String },
 }
 
+/// Bag (rosbag2 MCAP) errors.
+#[derive(Debug, thiserror::Error)]
+pub enum BagError {
+    #[error("{path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("{path}: MCAP: {msg}")]
+    Mcap { path: PathBuf, msg: String },
+    #[error("{path}: metadata.yaml: {msg}")]
+    Metadata { path: PathBuf, msg: String },
+    #[error("{path}: {msg}")]
+    Invalid { path: PathBuf, msg: String },
+}
+
 /// The crate error.
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
@@ -96,6 +109,8 @@ pub enum Error {
     Config(#[from] ConfigError),
     #[error(transparent)]
     Output(#[from] OutputError),
+    #[error(transparent)]
+    Bag(#[from] BagError),
 }
 
 pub type Result<T, E = Error> = std::result::Result<T, E>;

@@ -9,6 +9,7 @@
 //! entry point and `ARCHITECTURE.md` for the module map.
 
 pub mod app;
+pub mod bag;
 pub mod config;
 pub mod error;
 pub mod margin;
@@ -18,6 +19,7 @@ pub mod phantom;
 pub mod pipeline;
 pub mod registration;
 pub mod report;
+pub mod ros;
 pub mod volume;
 
 pub use error::{Error, Result};

@@ -1,0 +1,17 @@
+# Result of one margin computation, published latched on ~/margin_risk.
+# Per-vertex arrays are aligned with the points of the ~/margin_mesh TRIANGLE_LIST marker
+# (one value per marker point).
+std_msgs/Header header
+float64 tolerance              # requested risk tolerance alpha
+float64 overall_risk           # fraction of the ensemble with a positive margin
+float64 overall_risk_upper     # Wilson 95 % upper bound of overall_risk
+uint32 n_registrations         # ensemble size Nr
+string method                  # variable | uniform
+float64 margin_volume_cm3
+float64 kidney_in_margin_cm3
+float64 mahalanobis_mean       # final-shell Mahalanobis distance, mean
+float64 mahalanobis_std
+float64 registration_rmse_mm   # nominal registration RMSE
+float64 compute_time_s
+float32[] vertex_thickness_mm
+float32[] vertex_point_risk

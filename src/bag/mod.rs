@@ -1,0 +1,381 @@
+//! rosbag2 bags in MCAP storage, as `ros2 bag record -s mcap` writes them: a directory with
+//! `metadata.yaml` and `NAME_0.mcap` (profile `ros2`, one `ros2msg` schema per type, one
+//! `cdr` channel per topic with `offered_qos_profiles` metadata). Messages are raw CDR bytes
+//! here: this module knows no ROS types.
+//!
+//! Reading accepts real bags: zstd/lz4 chunks or none, any file names listed in
+//! `metadata.yaml` (versions 5–9) or any `*.mcap` in the directory, and files without a
+//! footer (a journal cut short by a crash).
+
+use std::collections::{BTreeMap, HashMap};
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+
+use crate::error::BagError;
+
+/// Largest bag file read into memory.
+pub const MAX_BAG_FILE_BYTES: u64 = 2 << 30;
+
+/// A topic to record.
+#[derive(Debug, Clone)]
+pub struct TopicSpec {
+    pub name: String,
+    /// `pkg/msg/Type`.
+    pub type_name: String,
+    /// The `ros2msg` schema text.
+    pub schema: String,
+    /// `offered_qos_profiles` YAML.
+    pub qos_yaml: String,
+}
+
+/// One message read from a bag.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BagMessage {
+    pub topic: String,
+    pub type_name: String,
+    pub log_time_ns: u64,
+    pub publish_time_ns: u64,
+    /// CDR with its 4-byte encapsulation header.
+    pub data: Vec<u8>,
+}
+
+/// QoS YAML as rosbag2 writes it (one profile).
+pub fn qos_yaml(reliable: bool, transient_local: bool, depth: u32) -> String {
+    format!(
+        "- history: 1\n  depth: {depth}\n  reliability: {}\n  durability: {}\n  deadline:\n    sec: 9223372036\n    nsec: 854775807\n  lifespan:\n    sec: 9223372036\n    nsec: 854775807\n  liveliness: 1\n  liveliness_lease_duration:\n    sec: 9223372036\n    nsec: 854775807\n  avoid_ros_namespace_conventions: false\n",
+        if reliable { 1 } else { 2 },
+        if transient_local { 1 } else { 2 }
+    )
+}
+
+/// Writes a rosbag2 MCAP bag. `durable` writes unchunked records and flushes after every
+/// message, so a process killed at any point leaves every message written so far readable.
+pub struct BagWriter {
+    dir: PathBuf,
+    file_name: String,
+    path: PathBuf,
+    writer: Option<mcap::Writer<BufWriter<File>>>,
+    channels: HashMap<String, (u16, usize)>,
+    topics: Vec<TopicSpec>,
+    counts: Vec<u64>,
+    first_ns: Option<u64>,
+    last_ns: u64,
+    sequence: u32,
+    durable: bool,
+}
+
+fn merr(path: &Path, e: impl std::fmt::Display) -> BagError {
+    BagError::Mcap { path: path.to_path_buf(), msg: e.to_string() }
+}
+
+impl BagWriter {
+    /// Create `dir` (must not exist) with `NAME_0.mcap`, NAME = the directory name.
+    pub fn create(dir: &Path, topics: &[TopicSpec], durable: bool) -> Result<Self, BagError> {
+        if dir.exists() {
+            return Err(BagError::Invalid { path: dir.to_path_buf(), msg: "bag directory already exists".into() });
+        }
+        std::fs::create_dir_all(dir).map_err(|e| BagError::Io { path: dir.to_path_buf(), source: e })?;
+        let name = dir.file_name().and_then(|n| n.to_str()).unwrap_or("bag").to_string();
+        let file_name = format!("{name}_0.mcap");
+        let path = dir.join(&file_name);
+        let f = File::create(&path).map_err(|e| BagError::Io { path: path.clone(), source: e })?;
+        let mut opts = mcap::WriteOptions::new().profile("ros2").library(format!("safemargin {}", env!("CARGO_PKG_VERSION")));
+        if durable {
+            opts = opts.use_chunks(false).compression(None);
+        } else {
+            opts = opts.compression(Some(mcap::Compression::Zstd));
+        }
+        let mut writer = opts.create(BufWriter::new(f)).map_err(|e| merr(&path, e))?;
+        let mut channels = HashMap::new();
+        let mut schema_ids: HashMap<String, u16> = HashMap::new();
+        for (i, t) in topics.iter().enumerate() {
+            let sid = match schema_ids.get(&t.type_name) {
+                Some(&s) => s,
+                None => {
+                    let s = writer.add_schema(&t.type_name, "ros2msg", t.schema.as_bytes()).map_err(|e| merr(&path, e))?;
+                    schema_ids.insert(t.type_name.clone(), s);
+                    s
+                }
+            };
+            let mut md = BTreeMap::new();
+            md.insert("offered_qos_profiles".to_string(), t.qos_yaml.clone());
+            let cid = writer.add_channel(sid, &t.name, "cdr", &md).map_err(|e| merr(&path, e))?;
+            channels.insert(t.name.clone(), (cid, i));
+        }
+        let mut w = Self {
+            dir: dir.to_path_buf(),
+            file_name,
+            path,
+            writer: Some(writer),
+            channels,
+            topics: topics.to_vec(),
+            counts: vec![0; topics.len()],
+            first_ns: None,
+            last_ns: 0,
+            sequence: 0,
+            durable,
+        };
+        if durable {
+            w.flush()?;
+        }
+        w.write_metadata()?;
+        Ok(w)
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    fn flush(&mut self) -> Result<(), BagError> {
+        let path = self.path.clone();
+        if let Some(w) = self.writer.as_mut() {
+            w.flush().map_err(|e| merr(&path, e))?;
+        }
+        Ok(())
+    }
+
+    /// Append a message (CDR bytes with encapsulation header) to `topic`.
+    pub fn write(&mut self, topic: &str, log_time_ns: u64, publish_time_ns: u64, data: &[u8]) -> Result<(), BagError> {
+        let &(cid, ti) = self.channels.get(topic).ok_or_else(|| BagError::Invalid { path: self.path.clone(), msg: format!("topic {topic} was not declared") })?;
+        self.sequence = self.sequence.wrapping_add(1);
+        let header = mcap::records::MessageHeader { channel_id: cid, sequence: self.sequence, log_time: log_time_ns, publish_time: publish_time_ns };
+        let path = self.path.clone();
+        let w = self.writer.as_mut().ok_or_else(|| BagError::Invalid { path: path.clone(), msg: "bag already finished".into() })?;
+        w.write_to_known_channel(&header, data).map_err(|e| merr(&path, e))?;
+        self.counts[ti] += 1;
+        self.first_ns = Some(self.first_ns.map_or(log_time_ns, |f| f.min(log_time_ns)));
+        self.last_ns = self.last_ns.max(log_time_ns);
+        if self.durable {
+            self.flush()?;
+        }
+        Ok(())
+    }
+
+    fn write_metadata(&self) -> Result<(), BagError> {
+        let start = self.first_ns.unwrap_or(0);
+        let duration = self.last_ns.saturating_sub(start);
+        let total: u64 = self.counts.iter().sum();
+        let mut y = String::from("rosbag2_bagfile_information:\n  version: 9\n  storage_identifier: mcap\n");
+        y += &format!("  duration:\n    nanoseconds: {duration}\n  starting_time:\n    nanoseconds_since_epoch: {start}\n  message_count: {total}\n");
+        y += "  topics_with_message_count:\n";
+        for (t, c) in self.topics.iter().zip(&self.counts) {
+            y += &format!(
+                "    - topic_metadata:\n        name: {}\n        type: {}\n        serialization_format: cdr\n        offered_qos_profiles: {}\n        type_description_hash: \"\"\n      message_count: {c}\n",
+                t.name,
+                t.type_name,
+                serde_json::to_string(&t.qos_yaml).unwrap_or_else(|_| "\"\"".into())
+            );
+        }
+        y += &format!("  compression_format: \"\"\n  compression_mode: \"\"\n  relative_file_paths:\n    - {}\n", self.file_name);
+        y += &format!(
+            "  files:\n    - path: {}\n      starting_time:\n        nanoseconds_since_epoch: {start}\n      duration:\n        nanoseconds: {duration}\n      message_count: {total}\n",
+            self.file_name
+        );
+        y += "  custom_data: ~\n  ros_distro: jazzy\n";
+        let p = self.dir.join("metadata.yaml");
+        let tmp = self.dir.join(".metadata.yaml.tmp");
+        std::fs::write(&tmp, y).map_err(|e| BagError::Io { path: tmp.clone(), source: e })?;
+        std::fs::rename(&tmp, &p).map_err(|e| BagError::Io { path: p, source: e })
+    }
+
+    /// Write the MCAP summary and the final `metadata.yaml`.
+    pub fn finish(mut self) -> Result<PathBuf, BagError> {
+        let path = self.path.clone();
+        if let Some(mut w) = self.writer.take() {
+            w.finish().map_err(|e| merr(&path, e))?;
+        }
+        self.write_metadata()?;
+        Ok(self.dir.clone())
+    }
+}
+
+/// Summary of a bag.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct BagInfo {
+    pub path: PathBuf,
+    pub files: Vec<PathBuf>,
+    pub metadata_version: Option<u64>,
+    pub topics: Vec<(String, String, u64)>,
+    pub messages: u64,
+    pub start_ns: u64,
+    pub end_ns: u64,
+    /// The last file ended without a footer (cut short).
+    pub truncated: bool,
+}
+
+/// The `.mcap` files of a bag directory (from `metadata.yaml`, else every `*.mcap`), or the
+/// file itself.
+pub fn bag_files(path: &Path) -> Result<(Vec<PathBuf>, Option<u64>), BagError> {
+    if path.is_file() {
+        return Ok((vec![path.to_path_buf()], None));
+    }
+    if !path.is_dir() {
+        return Err(BagError::Invalid { path: path.to_path_buf(), msg: "no such bag (directory or .mcap file)".into() });
+    }
+    let meta = path.join("metadata.yaml");
+    let mut version = None;
+    let mut files = Vec::new();
+    if meta.exists() {
+        let text = std::fs::read_to_string(&meta).map_err(|e| BagError::Io { path: meta.clone(), source: e })?;
+        let v: serde_yaml_ng::Value = serde_yaml_ng::from_str(&text).map_err(|e| BagError::Metadata { path: meta.clone(), msg: e.to_string() })?;
+        let info = v.get("rosbag2_bagfile_information").ok_or_else(|| BagError::Metadata { path: meta.clone(), msg: "no rosbag2_bagfile_information".into() })?;
+        version = info.get("version").and_then(|x| x.as_u64());
+        if let Some(id) = info.get("storage_identifier").and_then(|x| x.as_str()) {
+            if id != "mcap" {
+                return Err(BagError::Metadata { path: meta, msg: format!("storage '{id}' is not supported (record with -s mcap)") });
+            }
+        }
+        if let Some(list) = info.get("relative_file_paths").and_then(|x| x.as_sequence()) {
+            for f in list.iter().filter_map(|x| x.as_str()) {
+                let rel = Path::new(f);
+                if rel.is_absolute() || rel.components().any(|c| matches!(c, std::path::Component::ParentDir)) {
+                    return Err(BagError::Metadata { path: meta, msg: format!("file path '{f}' leaves the bag directory") });
+                }
+                // Real bags list the file as NAME_0.mcap or with the directory prefix.
+                let p = path.join(rel);
+                let alt = path.join(rel.file_name().unwrap_or_default());
+                files.push(if p.exists() { p } else { alt });
+            }
+        }
+    }
+    if files.is_empty() {
+        let mut v: Vec<PathBuf> = std::fs::read_dir(path)
+            .map_err(|e| BagError::Io { path: path.to_path_buf(), source: e })?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
+            .collect();
+        v.sort();
+        files = v;
+    }
+    if files.is_empty() {
+        return Err(BagError::Invalid { path: path.to_path_buf(), msg: "no .mcap file in the bag".into() });
+    }
+    Ok((files, version))
+}
+
+/// Read every message of a bag in file order. A file cut short (no footer, or a torn last
+/// record) yields the messages before the damage and sets `truncated`.
+pub fn read_bag(path: &Path) -> Result<(BagInfo, Vec<BagMessage>), BagError> {
+    let (files, version) = bag_files(path)?;
+    let mut messages = Vec::new();
+    let mut truncated = false;
+    for f in &files {
+        let len = std::fs::metadata(f).map_err(|e| BagError::Io { path: f.clone(), source: e })?.len();
+        if len > MAX_BAG_FILE_BYTES {
+            return Err(BagError::Invalid { path: f.clone(), msg: format!("{len} bytes exceeds the {MAX_BAG_FILE_BYTES}-byte limit") });
+        }
+        let buf = std::fs::read(f).map_err(|e| BagError::Io { path: f.clone(), source: e })?;
+        let stream = mcap::MessageStream::new_with_options(&buf, mcap::read::Options::IgnoreEndMagic.into()).map_err(|e| merr(f, e))?;
+        for m in stream {
+            match m {
+                Ok(m) => messages.push(BagMessage {
+                    topic: m.channel.topic.clone(),
+                    type_name: m.channel.schema.as_ref().map(|s| s.name.clone()).unwrap_or_default(),
+                    log_time_ns: m.log_time,
+                    publish_time_ns: m.publish_time,
+                    data: m.data.into_owned(),
+                }),
+                Err(e) => {
+                    // Damage at the end (a crash mid-write) keeps what came before; damage
+                    // with a footer present is an error.
+                    if buf.ends_with(mcap::MAGIC) {
+                        return Err(merr(f, e));
+                    }
+                    truncated = true;
+                    break;
+                }
+            }
+        }
+        if !buf.ends_with(mcap::MAGIC) {
+            truncated = true;
+        }
+    }
+    let mut topics: Vec<(String, String, u64)> = Vec::new();
+    for m in &messages {
+        match topics.iter_mut().find(|t| t.0 == m.topic) {
+            Some(t) => t.2 += 1,
+            None => topics.push((m.topic.clone(), m.type_name.clone(), 1)),
+        }
+    }
+    let info = BagInfo {
+        path: path.to_path_buf(),
+        files,
+        metadata_version: version,
+        messages: messages.len() as u64,
+        start_ns: messages.iter().map(|m| m.log_time_ns).min().unwrap_or(0),
+        end_ns: messages.iter().map(|m| m.log_time_ns).max().unwrap_or(0),
+        topics,
+        truncated,
+    };
+    Ok((info, messages))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn spec() -> Vec<TopicSpec> {
+        vec![
+            TopicSpec { name: "/a".into(), type_name: "std_msgs/msg/String".into(), schema: "string data\n".into(), qos_yaml: qos_yaml(true, false, 10) },
+            TopicSpec { name: "/b".into(), type_name: "std_msgs/msg/String".into(), schema: "string data\n".into(), qos_yaml: qos_yaml(true, true, 1) },
+        ]
+    }
+
+    #[test]
+    fn write_read_round_trip_compressed_and_durable() {
+        for durable in [false, true] {
+            let d = tempfile::tempdir().unwrap();
+            let bag = d.path().join("run1");
+            let mut w = BagWriter::create(&bag, &spec(), durable).unwrap();
+            for i in 0..50u64 {
+                w.write(if i % 2 == 0 { "/a" } else { "/b" }, 1000 + i, 1000 + i, &[0, 1, 0, 0, i as u8]).unwrap();
+            }
+            assert!(w.write("/c", 0, 0, &[]).is_err());
+            w.finish().unwrap();
+            assert!(bag.join("run1_0.mcap").exists());
+            let (info, msgs) = read_bag(&bag).unwrap();
+            assert_eq!(msgs.len(), 50);
+            assert!(!info.truncated);
+            assert_eq!(info.metadata_version, Some(9));
+            assert_eq!(info.topics, vec![("/a".into(), "std_msgs/msg/String".into(), 25), ("/b".into(), "std_msgs/msg/String".into(), 25)]);
+            assert_eq!(msgs[7].data, vec![0, 1, 0, 0, 7]);
+            let meta = std::fs::read_to_string(bag.join("metadata.yaml")).unwrap();
+            assert!(meta.contains("message_count: 50") && meta.contains("run1_0.mcap"));
+        }
+    }
+
+    #[test]
+    fn a_durable_bag_cut_short_keeps_every_flushed_message() {
+        let d = tempfile::tempdir().unwrap();
+        let bag = d.path().join("journal");
+        let mut w = BagWriter::create(&bag, &spec(), true).unwrap();
+        for i in 0..20u64 {
+            w.write("/a", i, i, &[0, 1, 0, 0, i as u8]).unwrap();
+        }
+        // Simulate SIGKILL: copy the file as it is on disk now, never finishing the writer.
+        let snapshot = d.path().join("copy");
+        std::fs::create_dir_all(&snapshot).unwrap();
+        std::fs::copy(bag.join("journal_0.mcap"), snapshot.join("journal_0.mcap")).unwrap();
+        let (info, msgs) = read_bag(&snapshot).unwrap();
+        assert!(info.truncated);
+        assert_eq!(msgs.len(), 20);
+        // A torn last record too.
+        let b = std::fs::read(snapshot.join("journal_0.mcap")).unwrap();
+        std::fs::write(snapshot.join("journal_0.mcap"), &b[..b.len() - 3]).unwrap();
+        let (_, msgs) = read_bag(&snapshot).unwrap();
+        assert_eq!(msgs.len(), 19);
+        drop(w);
+    }
+
+    #[test]
+    fn hostile_metadata_is_rejected() {
+        let d = tempfile::tempdir().unwrap();
+        std::fs::write(d.path().join("metadata.yaml"), "rosbag2_bagfile_information:\n  version: 5\n  storage_identifier: mcap\n  relative_file_paths: [../../etc/passwd]\n").unwrap();
+        assert!(read_bag(d.path()).unwrap_err().to_string().contains("leaves the bag"));
+        std::fs::write(d.path().join("metadata.yaml"), "rosbag2_bagfile_information:\n  version: 5\n  storage_identifier: sqlite3\n").unwrap();
+        assert!(read_bag(d.path()).unwrap_err().to_string().contains("sqlite3"));
+        std::fs::write(d.path().join("metadata.yaml"), ": : :").unwrap();
+        assert!(read_bag(d.path()).is_err());
+    }
+}

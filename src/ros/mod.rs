@@ -1,0 +1,4 @@
+//! Everything ROS: message types, conversions to and from the core types, and (in the node
+//! binary) the DDS adapter. Nothing outside this module sees a ROS type.
+
+pub mod msgs;
