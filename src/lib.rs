@@ -19,6 +19,7 @@ pub mod phantom;
 pub mod pipeline;
 pub mod registration;
 pub mod report;
+pub mod swab;
 pub mod ros;
 pub mod volume;
 

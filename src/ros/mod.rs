@@ -2,3 +2,5 @@
 //! binary) the DDS adapter. Nothing outside this module sees a ROS type.
 
 pub mod msgs;
+pub mod convert;
+pub mod journal;

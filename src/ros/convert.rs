@@ -1,0 +1,138 @@
+//! Conversions between ROS messages and core types (the only place they meet).
+
+use crate::math::{Iso3, Point3};
+use crate::mesh::TriMesh;
+use crate::ros::msgs::*;
+use crate::swab::ToolSample;
+
+/// `measured_cp` (metres) → a tool sample (mm).
+pub fn tool_sample(p: &PoseStamped) -> ToolSample {
+    let q = &p.pose.position;
+    ToolSample { stamp_ns: p.header.stamp.to_ns(), frame_id: p.header.frame_id.clone(), position_mm: Point3::new(q.x * 1000.0, q.y * 1000.0, q.z * 1000.0) }
+}
+
+pub fn header(frame_id: &str, stamp_ns: i64) -> Header {
+    Header { stamp: Time::from_ns(stamp_ns), frame_id: frame_id.to_string() }
+}
+
+fn pt_m(p: &Point3) -> Point {
+    Point { x: p.x / 1000.0, y: p.y / 1000.0, z: p.z / 1000.0 }
+}
+
+/// Thickness colour map: red at 0 mm through yellow to green at `full_mm` and beyond.
+pub fn thickness_colour(t_mm: f64, full_mm: f64) -> ColorRGBA {
+    let u = (t_mm / full_mm).clamp(0.0, 1.0) as f32;
+    if u < 0.5 {
+        ColorRGBA { r: 1.0, g: 2.0 * u, b: 0.1, a: 1.0 }
+    } else {
+        ColorRGBA { r: 2.0 * (1.0 - u), g: 1.0, b: 0.1, a: 1.0 }
+    }
+}
+
+/// A TRIANGLE_LIST marker of `mesh` (image mm) in the robot frame (metres), through
+/// `robot_from_image`. Per-vertex colours from `vertex_values` (one per mesh vertex) when
+/// given; then `color.a` stays 1 (RViz multiplies the alphas).
+#[allow(clippy::too_many_arguments)]
+pub fn triangle_marker(mesh: &TriMesh, robot_from_image: &Iso3, frame_id: &str, stamp_ns: i64, ns: &str, id: i32, color: ColorRGBA, vertex_colours: Option<&[ColorRGBA]>) -> Marker {
+    let mut points = Vec::with_capacity(mesh.triangles.len() * 3);
+    let mut colors = Vec::new();
+    for t in &mesh.triangles {
+        for &v in t {
+            points.push(pt_m(&(robot_from_image * mesh.vertices[v as usize])));
+            if let Some(c) = vertex_colours {
+                colors.push(c[v as usize]);
+            }
+        }
+    }
+    Marker {
+        header: header(frame_id, stamp_ns),
+        ns: ns.into(),
+        id,
+        r#type: Marker::TRIANGLE_LIST,
+        action: Marker::ADD,
+        pose: Pose::default(),
+        scale: Vector3 { x: 1.0, y: 1.0, z: 1.0 },
+        color,
+        points,
+        colors,
+        ..Default::default()
+    }
+}
+
+/// Per-marker-point values (3 per triangle) from per-vertex values.
+pub fn per_marker_point(mesh: &TriMesh, values: &[f64]) -> Vec<f32> {
+    mesh.triangles.iter().flat_map(|t| t.iter().map(|&v| values[v as usize] as f32)).collect()
+}
+
+/// Swab points (robot mm) as a POINTS marker.
+pub fn points_marker(points_mm: &[Point3], frame_id: &str, stamp_ns: i64) -> Marker {
+    Marker {
+        header: header(frame_id, stamp_ns),
+        ns: "swab".into(),
+        id: 2,
+        r#type: Marker::POINTS,
+        action: Marker::ADD,
+        pose: Pose::default(),
+        scale: Vector3 { x: 0.001, y: 0.001, z: 0.0 },
+        color: ColorRGBA { r: 0.2, g: 0.6, b: 1.0, a: 1.0 },
+        points: points_mm.iter().map(pt_m).collect(),
+        ..Default::default()
+    }
+}
+
+/// Points (robot mm) as an x, y, z float32 PointCloud2 in metres.
+pub fn point_cloud(points_mm: &[Point3], frame_id: &str, stamp_ns: i64) -> PointCloud2 {
+    let mut data = Vec::with_capacity(points_mm.len() * 12);
+    for p in points_mm {
+        for c in [p.x, p.y, p.z] {
+            data.extend_from_slice(&((c / 1000.0) as f32).to_le_bytes());
+        }
+    }
+    let field = |name: &str, offset| PointField { name: name.into(), offset, datatype: 7, count: 1 };
+    PointCloud2 {
+        header: header(frame_id, stamp_ns),
+        height: 1,
+        width: points_mm.len() as u32,
+        fields: vec![field("x", 0), field("y", 4), field("z", 8)],
+        is_bigendian: false,
+        point_step: 12,
+        row_step: 12 * points_mm.len() as u32,
+        data,
+        is_dense: true,
+    }
+}
+
+/// `image_from_robot` as a TransformStamped (parent = robot frame, child = `image_frame`):
+/// it maps image coordinates into the robot frame, i.e. it is robot_from_image in tf terms.
+pub fn registration_transform(image_from_robot: &Iso3, robot_frame: &str, image_frame: &str, stamp_ns: i64) -> TransformStamped {
+    let robot_from_image = image_from_robot.inverse();
+    let t = robot_from_image.translation.vector / 1000.0;
+    let q = robot_from_image.rotation;
+    TransformStamped {
+        header: header(robot_frame, stamp_ns),
+        child_frame_id: image_frame.into(),
+        transform: Transform { translation: Vector3 { x: t.x, y: t.y, z: t.z }, rotation: Quaternion { x: q.i, y: q.j, z: q.k, w: q.w } },
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::math::Vector3 as V3;
+
+    #[test]
+    fn marker_points_are_in_metres_through_the_registration() {
+        let mesh = TriMesh { vertices: vec![Point3::new(0.0, 0.0, 0.0), Point3::new(10.0, 0.0, 0.0), Point3::new(0.0, 10.0, 0.0)], triangles: vec![[0, 1, 2]] };
+        let image_from_robot = Iso3::translation(100.0, 0.0, 0.0);
+        let m = triangle_marker(&mesh, &image_from_robot.inverse(), "PSM1_base", 5, "margin", 0, ColorRGBA { a: 1.0, ..Default::default() }, None);
+        assert_eq!(m.points.len(), 3);
+        assert!((m.points[1].x - (-0.09)).abs() < 1e-12, "{:?}", m.points[1]);
+        let tf = registration_transform(&image_from_robot, "PSM1_base", "ct", 5);
+        assert!((tf.transform.translation.x + 0.1).abs() < 1e-12);
+        let s = tool_sample(&PoseStamped { header: header("PSM1_base", 7), pose: Pose { position: Point { x: 0.01, y: 0.02, z: -0.03 }, ..Default::default() } });
+        assert!((s.position_mm - Point3::new(10.0, 20.0, -30.0)).norm() < 1e-9);
+        let pc = point_cloud(&[Point3::from(V3::new(1.0, 2.0, 3.0))], "f", 0);
+        assert_eq!(pc.data.len(), 12);
+        assert_eq!(f32::from_le_bytes([pc.data[8], pc.data[9], pc.data[10], pc.data[11]]), 0.003);
+    }
+}
