@@ -99,6 +99,11 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// rosbag2 MCAP bags: make the phantom bag, summarise, play into the graph.
+    Bag {
+        #[command(subcommand)]
+        command: BagCommand,
+    },
     /// Risk of an existing margin under another ensemble.
     Check {
         run_dir: PathBuf,
@@ -108,6 +113,36 @@ enum Command {
         method: MethodArg,
         #[arg(long)]
         json: bool,
+    },
+}
+
+#[derive(Subcommand)]
+enum BagCommand {
+    /// Write the built-in phantom's dVRK-like swab bag (PSM1 measured_cp at 100 Hz + coag pedal).
+    Make {
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 1)]
+        case_seed: u64,
+    },
+    /// Summarise a bag (directory or .mcap).
+    Info {
+        bag: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Play a bag's PoseStamped and Joy topics into the ROS graph with the original timing
+    /// (run it inside launch_scripts/netns.sh or on a real robot network).
+    Play {
+        bag: PathBuf,
+        #[arg(long, default_value_t = 1.0)]
+        rate: f64,
+        /// Repeat forever.
+        #[arg(long = "loop")]
+        repeat: bool,
+        /// Wait this long for a subscriber before playing (s).
+        #[arg(long, default_value_t = 20.0)]
+        wait: f64,
     },
 }
 
@@ -280,7 +315,7 @@ impl Progress for Bars {
 
 fn init_logging(quiet: bool) {
     let default = if quiet { "warn" } else { "info" };
-    let filter = tracing_subscriber::EnvFilter::try_from_env("SAFEMARGIN_LOG").unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
+    let filter = tracing_subscriber::EnvFilter::try_from_env("SAFEMARGIN_LOG").unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(format!("{default},rustdds=error,ros2_client=error")));
     let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_target(false).try_init();
 }
 
@@ -379,6 +414,34 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     s.exposed_area_mm2,
                     s.files.join(", ")
                 );
+            }
+            Ok(())
+        }
+        Command::Bag { command } => {
+            init_logging(false);
+            match command {
+                BagCommand::Make { out, case_seed } => {
+                    let info = safemargin::ros::demo_bag::write_phantom_bag(&out, case_seed)?;
+                    println!("wrote {} ({} messages: {})", out.display(), info.messages, info.topics.iter().map(|t| format!("{} {} ×{}", t.0, t.1, t.2)).collect::<Vec<_>>().join(", "));
+                }
+                BagCommand::Info { bag, json } => {
+                    let (info, _) = safemargin::bag::read_bag(&bag)?;
+                    if json {
+                        println!("{}", serde_json::to_string_pretty(&info)?);
+                    } else {
+                        println!("bag {}: {} messages over {:.2} s{}", bag.display(), info.messages, (info.end_ns.saturating_sub(info.start_ns)) as f64 / 1e9, if info.truncated { " (cut short: no footer)" } else { "" });
+                        for (t, ty, n) in &info.topics {
+                            println!("  {t:<32} {ty:<36} {n}");
+                        }
+                    }
+                }
+                BagCommand::Play { bag, rate, repeat, wait } => loop {
+                    let n = safemargin::ros::node::tools::play(&bag, rate, std::time::Duration::from_secs_f64(wait)).map_err(anyhow::Error::msg)?;
+                    eprintln!("played {n} messages from {}", bag.display());
+                    if !repeat {
+                        break;
+                    }
+                },
             }
             Ok(())
         }

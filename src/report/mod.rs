@@ -259,6 +259,22 @@ fn margin_segment_name(m: Method) -> &'static str {
     }
 }
 
+/// The tumor surface and, per grown margin, its surface (thickness, point risk) and metrics.
+pub fn surfaces(plan: &PlanResult, config: &Config) -> Result<(TriMesh, Vec<(MarginSurface, MarginMetrics)>)> {
+    let tumor_mesh = tumor_surface(&plan.roi);
+    let tumor_target = MeshTarget::new(&tumor_mesh)?;
+    let out = plan
+        .margins
+        .iter()
+        .map(|r| {
+            let surf = margin_surface(&plan.roi, r, &tumor_target, plan, config);
+            let m = metrics(&plan.roi, r, &surf);
+            (surf, m)
+        })
+        .collect();
+    Ok((tumor_mesh, out))
+}
+
 /// Write every output of a planning run into `dir` (a temporary directory that the caller
 /// commits). Returns the metrics and the file names written.
 pub fn write_run(dir: &OutputDir, case: &Case, plan: &PlanResult, config: &Config, command: &str) -> Result<(Vec<MarginMetrics>, Vec<String>)> {
@@ -290,14 +306,11 @@ pub fn write_run(dir: &OutputDir, case: &Case, plan: &PlanResult, config: &Confi
     nifti_io::write_labelmap(&dir.path("margin.nii.gz"), &vols.geometry, &labels)?;
     files.push("margin.nii.gz".into());
     // Meshes.
-    let tumor_mesh = tumor_surface(&plan.roi);
+    let (tumor_mesh, surfaces) = surfaces(plan, config)?;
     mesh_io::write_stl(&dir.path("tumor.stl"), &tumor_mesh)?;
     files.push("tumor.stl".into());
-    let tumor_target = MeshTarget::new(&tumor_mesh)?;
     let mut all_metrics = Vec::new();
-    let mut surfaces = Vec::new();
-    for r in &plan.margins {
-        let surf = margin_surface(&plan.roi, r, &tumor_target, plan, config);
+    for (r, (surf, m)) in plan.margins.iter().zip(surfaces) {
         let (stl, ply) = match r.method {
             Method::Variable => ("margin.stl", "margin.ply"),
             Method::Uniform => ("margin_uniform.stl", "margin_uniform.ply"),
@@ -306,8 +319,7 @@ pub fn write_run(dir: &OutputDir, case: &Case, plan: &PlanResult, config: &Confi
         mesh_io::write_ply(&dir.path(ply), &surf.mesh, &[("thickness_mm", &surf.thickness_mm), ("point_risk", &surf.point_risk)])?;
         files.push(stl.into());
         files.push(ply.into());
-        all_metrics.push(metrics(&plan.roi, r, &surf));
-        surfaces.push(surf);
+        all_metrics.push(m);
     }
     plan.ensemble.write_csv(&dir.path("ensemble.csv"))?;
     files.push("ensemble.csv".into());

@@ -4,3 +4,6 @@
 pub mod msgs;
 pub mod convert;
 pub mod journal;
+pub mod demo_bag;
+pub mod params;
+pub mod node;

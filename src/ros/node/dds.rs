@@ -1,0 +1,285 @@
+//! The DDS side of the node (ros2-client): topics, services, latched outputs, the main loop.
+
+use std::collections::BTreeMap;
+use std::time::{Duration, Instant};
+
+use ros2_client::{
+    qos::{Durability, History, WhenFull},
+    Context, ContextOptions, MessageTypeName, Name, NodeName, NodeOptions, QosProfile, ServiceMapping, ServiceTypeName,
+};
+
+use super::{now_ns, NodeCore, RunOptions};
+use crate::bag::read_bag;
+use crate::ros::msgs::*;
+
+macro_rules! impl_message {
+    ($($t:ty),*) => { $(impl ros2_client::Message for $t {})* };
+}
+impl_message!(PoseStamped, PointStamped, Joy, Marker, MarkerArray, MarginRisk, Status, TransformStamped, PointCloud2, ComputeMarginRequest, ComputeMarginResponse, TriggerRequest, TriggerResponse);
+
+pub fn reliable(transient_local: bool, depth: usize) -> QosProfile {
+    QosProfile::publisher_default()
+        .reliability_reliable(WhenFull::DEFAULT)
+        .durability(if transient_local { Durability::TransientLocal } else { Durability::Volatile })
+        .history(History::KeepLast { depth })
+}
+
+/// Resolve a ROS name (`~/x` private, `x` relative, `/x` absolute) and apply remaps.
+pub fn resolve_name(name: &str, namespace: &str, node: &str, remaps: &BTreeMap<String, String>) -> String {
+    if let Some(r) = remaps.get(name) {
+        return resolve_name(r, namespace, node, &BTreeMap::new());
+    }
+    let ns = namespace.trim_end_matches('/');
+    let full = if let Some(rest) = name.strip_prefix("~/") {
+        format!("{ns}/{node}/{rest}")
+    } else if name.starts_with('/') {
+        name.to_string()
+    } else {
+        format!("{ns}/{name}")
+    };
+    let full = if full.starts_with('/') { full } else { format!("/{full}") };
+    remaps.get(&full).cloned().unwrap_or(full)
+}
+
+/// Service mapping from a parameter / `RMW_IMPLEMENTATION`.
+pub fn service_mapping(param: &str) -> ServiceMapping {
+    match param {
+        "cyclone" => ServiceMapping::Cyclone,
+        "enhanced" => ServiceMapping::Enhanced,
+        _ => {
+            if std::env::var("RMW_IMPLEMENTATION").is_ok_and(|v| v.contains("cyclonedds")) {
+                ServiceMapping::Cyclone
+            } else {
+                ServiceMapping::Enhanced
+            }
+        }
+    }
+}
+
+pub fn domain_id() -> u16 {
+    std::env::var("ROS_DOMAIN_ID").ok().and_then(|v| v.trim().parse::<u16>().ok()).filter(|&d| d <= 232).unwrap_or(0)
+}
+
+fn name(full: &str) -> Result<Name, String> {
+    Name::parse(full).map_err(|e| format!("bad ROS name '{full}': {e:?}"))
+}
+
+/// Run the node until SIGINT/SIGTERM.
+pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    {
+        let s = stop.clone();
+        let _ = ctrlc::set_handler(move || s.store(true, std::sync::atomic::Ordering::SeqCst));
+    }
+    let ctx = Context::with_options(ContextOptions::new().domain_id(domain_id())).map_err(|e| format!("DDS context: {e:?}"))?;
+    let mut node = ctx
+        .new_node(NodeName::new(&opts.namespace, &opts.node_name).map_err(|e| format!("node name: {e:?}"))?, NodeOptions::new().enable_rosout(true))
+        .map_err(|e| format!("node: {e:?}"))?;
+    let spinner = node.spinner().map_err(|e| format!("spinner: {e:?}"))?;
+    std::thread::spawn(move || {
+        let _ = smol::block_on(spinner.spin());
+    });
+    let r = |n: &str| resolve_name(n, &opts.namespace, &opts.node_name, &opts.remaps);
+    let p = core.params.clone();
+    let mapping = service_mapping(&p.service_mapping);
+    tracing::info!("node {}/{} on domain {}, service mapping {:?}", opts.namespace.trim_end_matches('/'), opts.node_name, domain_id(), mapping);
+
+    // Subscriptions.
+    let cp_topic = node.create_topic(&name(&r(&p.measured_cp_topic))?, MessageTypeName::new("geometry_msgs", "PoseStamped"), &reliable(false, 100)).map_err(|e| format!("{e:?}"))?;
+    let cp_sub = node.create_subscription::<PoseStamped>(&cp_topic, None).map_err(|e| format!("{e:?}"))?;
+    let gate_sub = if p.gate_topic.is_empty() {
+        None
+    } else {
+        let t = node.create_topic(&name(&r(&p.gate_topic))?, MessageTypeName::new("sensor_msgs", "Joy"), &reliable(true, 100)).map_err(|e| format!("{e:?}"))?;
+        Some(node.create_subscription::<Joy>(&t, None).map_err(|e| format!("{e:?}"))?)
+    };
+    // Latched publishers.
+    macro_rules! latched {
+        ($ty:ty, $n:expr, $pkg:expr, $tn:expr) => {{
+            let t = node.create_topic(&name(&r($n))?, MessageTypeName::new($pkg, $tn), &reliable(true, 1)).map_err(|e| format!("{e:?}"))?;
+            node.create_publisher::<$ty>(&t, None).map_err(|e| format!("{e:?}"))?
+        }};
+    }
+    let pub_margin = latched!(Marker, "~/margin_mesh", "visualization_msgs", "Marker");
+    let pub_tumor = latched!(Marker, "~/tumor_mesh", "visualization_msgs", "Marker");
+    let pub_overlay = latched!(MarkerArray, "~/overlay", "visualization_msgs", "MarkerArray");
+    let pub_risk = latched!(MarginRisk, "~/margin_risk", "safemargin", "MarginRisk");
+    let pub_reg = latched!(TransformStamped, "~/registration", "geometry_msgs", "TransformStamped");
+    let pub_swab = latched!(PointCloud2, "~/swab", "sensor_msgs", "PointCloud2");
+    let pub_status = latched!(Status, "~/status", "safemargin", "Status");
+    // Services.
+    let sq = reliable(false, 10);
+    macro_rules! server {
+        ($req:ty, $resp:ty, $n:expr, $pkg:expr, $tn:expr) => {
+            node.create_server::<$req, $resp>(mapping, &name(&r($n))?, &ServiceTypeName::new($pkg, $tn), sq.clone(), sq.clone()).map_err(|e| format!("{e:?}"))?
+        };
+    }
+    let srv_start = server!(TriggerRequest, TriggerResponse, "~/start_swab", "std_srvs", "Trigger");
+    let srv_stop = server!(TriggerRequest, TriggerResponse, "~/stop_swab", "std_srvs", "Trigger");
+    let srv_clear = server!(TriggerRequest, TriggerResponse, "~/clear_swab", "std_srvs", "Trigger");
+    let srv_compute = server!(ComputeMarginRequest, ComputeMarginResponse, "~/compute_margin", "safemargin", "ComputeMargin");
+
+    // Replay source: messages in log-time order, fed through the same handlers.
+    let mut replay: Vec<crate::bag::BagMessage> = match &opts.replay {
+        Some(b) => read_bag(b).map_err(|e| e.to_string())?.1,
+        None => Vec::new(),
+    };
+    replay.reverse();
+    let replay_t0 = replay.last().map(|m| m.log_time_ns).unwrap_or(0);
+    let started = Instant::now();
+    let cp_name = r(&p.measured_cp_topic);
+    let gate_name = (!p.gate_topic.is_empty()).then(|| r(&p.gate_topic));
+
+    let mut pending_compute: Option<ros2_client::RmwRequestId> = None;
+    let mut last_status: Option<Status> = None;
+    let mut last_swab_pub = Instant::now() - Duration::from_secs(10);
+    let mut swab_published = usize::MAX;
+    let publish_status = |core: &NodeCore, last: &mut Option<Status>| {
+        let mut s = core.status(now_ns());
+        let changed = last.as_ref().is_none_or(|l| l.state != s.state || l.points != s.points || l.dropped != s.dropped || (l.progress - s.progress).abs() > 0.01 || l.message != s.message);
+        if changed {
+            s.header.stamp = Time::from_ns(now_ns());
+            let _ = pub_status.publish(s.clone());
+            *last = Some(s);
+        }
+    };
+    while !stop.load(std::sync::atomic::Ordering::SeqCst) {
+        let mut busy = false;
+        // Kinematics.
+        for _ in 0..10_000 {
+            match cp_sub.take() {
+                Ok(Some((msg, _))) => {
+                    core.on_pose(&msg);
+                    busy = true;
+                }
+                Ok(None) => break,
+                Err(e) => {
+                    core.malformed += 1;
+                    tracing::warn!("malformed message on {cp_name}: {e:?}");
+                }
+            }
+        }
+        if let Some(g) = &gate_sub {
+            loop {
+                match g.take() {
+                    Ok(Some((joy, _))) => core.on_gate(&joy),
+                    Ok(None) => break,
+                    Err(e) => {
+                        core.malformed += 1;
+                        tracing::warn!("malformed gate message: {e:?}");
+                    }
+                }
+            }
+        }
+        // Replay at the original timing.
+        let rate = if opts.replay_rate > 0.0 { opts.replay_rate } else { 1.0 };
+        while let Some(m) = replay.last() {
+            let due = Duration::from_secs_f64((m.log_time_ns.saturating_sub(replay_t0)) as f64 / 1e9 / rate);
+            if started.elapsed() < due {
+                break;
+            }
+            let m = replay.pop().expect("checked non-empty");
+            if m.topic == cp_name {
+                match decode_cdr::<PoseStamped>(&m.data) {
+                    Ok(ps) => {
+                        core.on_pose(&ps);
+                    }
+                    Err(e) => {
+                        core.malformed += 1;
+                        tracing::warn!("malformed bag message: {e}");
+                    }
+                }
+            } else if gate_name.as_deref() == Some(m.topic.as_str()) {
+                if let Ok(j) = decode_cdr::<Joy>(&m.data) {
+                    core.on_gate(&j);
+                }
+            }
+            busy = true;
+        }
+        // Services.
+        for (srv, which) in [(&srv_start, 0), (&srv_stop, 1), (&srv_clear, 2)] {
+            loop {
+                match srv.receive_request() {
+                    Ok(Some((id, _))) => {
+                        let resp = match which {
+                            0 => core.start_swab(),
+                            1 => core.stop_swab(),
+                            _ => core.clear_swab(),
+                        };
+                        if let Err(e) = srv.send_response(id, resp) {
+                            tracing::warn!("trigger response failed: {e:?}");
+                        }
+                    }
+                    Ok(None) => break,
+                    Err(e) => {
+                        core.malformed += 1;
+                        tracing::warn!("malformed trigger request: {e:?}");
+                    }
+                }
+            }
+        }
+        loop {
+            match srv_compute.receive_request() {
+                Ok(Some((id, req))) => {
+                    busy = true;
+                    if pending_compute.is_some() {
+                        let _ = srv_compute.send_response(id, ComputeMarginResponse { success: false, message: "a computation is already running; wait for its result".into(), ..Default::default() });
+                        continue;
+                    }
+                    match core.start_compute(&req, now_ns()) {
+                        Ok(()) => pending_compute = Some(id),
+                        Err(resp) => {
+                            tracing::warn!("compute refused: {}", resp.message);
+                            let _ = srv_compute.send_response(id, resp);
+                        }
+                    }
+                }
+                Ok(None) => break,
+                Err(e) => {
+                    core.malformed += 1;
+                    tracing::warn!("malformed compute request: {e:?}");
+                }
+            }
+        }
+        if let Some(result) = core.poll_compute() {
+            let resp = match result {
+                Ok(out) => {
+                    let _ = pub_margin.publish(out.margin_mesh);
+                    let _ = pub_tumor.publish(out.tumor_mesh);
+                    let _ = pub_overlay.publish(out.overlay);
+                    let _ = pub_reg.publish(out.registration);
+                    // The risk of the published (first) margin: its per-vertex arrays align with
+                    // ~/margin_mesh.
+                    if let Some(risk) = out.risks.into_iter().next() {
+                        let _ = pub_risk.publish(risk);
+                    }
+                    tracing::info!("{}", out.response.message);
+                    out.response
+                }
+                Err(e) => {
+                    tracing::error!("computation failed: {e}");
+                    ComputeMarginResponse { success: false, message: e, ..Default::default() }
+                }
+            };
+            if let Some(id) = pending_compute.take() {
+                if let Err(e) = srv_compute.send_response(id, resp) {
+                    tracing::warn!("compute response failed: {e:?}");
+                }
+            }
+        }
+        // Swab cloud at ≤ 2 Hz, status on change.
+        let n = core.recorder.points().len();
+        if n != swab_published && last_swab_pub.elapsed() > Duration::from_millis(500) {
+            let frame = core.recorder.frame().unwrap_or("").to_string();
+            let _ = pub_swab.publish(crate::ros::convert::point_cloud(core.recorder.points(), &frame, now_ns()));
+            swab_published = n;
+            last_swab_pub = Instant::now();
+        }
+        publish_status(&core, &mut last_status);
+        if !busy {
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    }
+    tracing::info!("shutting down");
+    Ok(())
+}

@@ -1,0 +1,325 @@
+//! The safemargin ROS 2 node: a message adapter over the library. `NodeCore` holds the
+//! state (swab recorder, journal, plan, compute job) and is free of DDS; `run` wires it to
+//! ros2-client topics and services. Bag replay feeds the same handlers as the live
+//! subscriptions.
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+use std::thread::JoinHandle;
+use std::time::Instant;
+
+use crate::app::load_config;
+use crate::config::{Config, Methods, Preset};
+use crate::math::{Iso3, Point3};
+use crate::phantom::{simulate_swab, SwabOptions, TumorPlacement};
+use crate::pipeline::{Case, Plan, Progress};
+use crate::ros::convert;
+use crate::ros::journal::SwabJournal;
+use crate::ros::msgs::*;
+use crate::ros::params::NodeParams;
+use crate::swab::{SwabRecorder, Verdict};
+use crate::volume::seg::SegmentSelector;
+
+/// The plan the node computes against: case, initial guess and engine configuration.
+pub struct PlanBase {
+    pub case: Case,
+    pub guess: Iso3,
+    pub config: Config,
+}
+
+/// Load the plan named by the parameters (`base_dir` resolves relative paths).
+pub fn load_plan(p: &NodeParams, base_dir: Option<&Path>) -> crate::Result<PlanBase> {
+    let config = load_config(Preset::Default, (!p.engine_config.is_empty()).then(|| p.resolve(&p.engine_config, base_dir)).as_deref())?;
+    let smoothing = config.surface.smoothing_iterations;
+    let pp = &p.plan;
+    if pp.segmentation.is_empty() {
+        let case = Case::phantom(&TumorPlacement::default(), pp.phantom_seed, smoothing)?;
+        let guess = if pp.initial_guess.is_empty() {
+            simulate_swab(&case.surface, &SwabOptions::default(), pp.phantom_seed)?.initial_guess
+        } else {
+            crate::registration::io::read_transform(&p.resolve(&pp.initial_guess, base_dir))?
+        };
+        return Ok(PlanBase { case, guess, config });
+    }
+    if pp.initial_guess.is_empty() {
+        return Err(crate::error::ConfigError::field("plan.initial_guess", "\"\"", "required with a segmentation file").into());
+    }
+    let seg = p.resolve(&pp.segmentation, base_dir);
+    let tumor_file = (!pp.tumor_file.is_empty()).then(|| p.resolve(&pp.tumor_file, base_dir));
+    let surface = (!pp.surface.is_empty()).then(|| p.resolve(&pp.surface, base_dir));
+    let case = Case::from_files(&seg, &SegmentSelector::parse(&pp.kidney_segment), tumor_file.as_deref(), &SegmentSelector::parse(&pp.tumor_segment), surface.as_deref(), smoothing)?;
+    let guess = crate::registration::io::read_transform(&p.resolve(&pp.initial_guess, base_dir))?;
+    Ok(PlanBase { case, guess, config })
+}
+
+/// Everything one computation publishes.
+pub struct ComputeOutputs {
+    pub response: ComputeMarginResponse,
+    pub margin_mesh: Marker,
+    pub tumor_mesh: Marker,
+    pub overlay: MarkerArray,
+    pub risks: Vec<MarginRisk>,
+    pub registration: TransformStamped,
+}
+
+/// A compute request with the node defaults filled in, or the reason it is refused.
+pub fn checked_request(req: &ComputeMarginRequest, p: &NodeParams) -> Result<(f64, usize, Methods, u64), String> {
+    let alpha = if req.risk_tolerance == 0.0 { p.risk_tolerance } else { req.risk_tolerance };
+    if !(alpha > 0.0 && alpha < 1.0) {
+        return Err(format!("risk_tolerance {} must be in (0, 1)", req.risk_tolerance));
+    }
+    let nr = if req.n_registrations == 0 { p.n_registrations } else { req.n_registrations } as usize;
+    if nr > 1_000_000 {
+        return Err(format!("n_registrations {nr} exceeds 1000000"));
+    }
+    let method = if req.method.is_empty() { p.method.as_str() } else { req.method.as_str() };
+    let methods = match method {
+        "variable" => Methods::Variable,
+        "uniform" => Methods::Uniform,
+        "both" => Methods::Both,
+        m => return Err(format!("method '{}' must be variable, uniform or both", m.chars().take(40).collect::<String>())),
+    };
+    let seed = if req.seed == 0 { p.seed } else { req.seed };
+    Ok((alpha, nr, methods, seed))
+}
+
+struct Counter(Arc<AtomicU64>);
+impl Progress for Counter {
+    fn tick(&self) {
+        self.0.fetch_add(1, Ordering::Relaxed);
+    }
+}
+
+/// Run one computation (on a worker thread).
+pub fn compute(base: &PlanBase, swab_robot: Vec<Point3>, alpha: f64, nr: usize, methods: Methods, seed: u64, frame: &str, image_frame: &str, stamp_ns: i64, progress: Arc<AtomicU64>) -> Result<ComputeOutputs, String> {
+    let start = Instant::now();
+    let mut config = base.config.clone();
+    config.margin.alpha = alpha;
+    config.ensemble.n_registrations = nr;
+    config.margin.methods = methods;
+    config.seed = seed;
+    config.validate().map_err(|e| e.to_string())?;
+    let swab_copy = swab_robot.clone();
+    let plan = Plan { case: base.case.clone(), swab_robot, guess: base.guess, config: config.clone(), truth: None };
+    let result = plan.run(&Counter(progress)).map_err(|e| e.to_string())?;
+    let (tumor, surfaces) = crate::report::surfaces(&result, &config).map_err(|e| e.to_string())?;
+    let robot_from_image = result.nominal.image_from_robot.inverse();
+    let elapsed = start.elapsed().as_secs_f64();
+    let (first_surface, first_metrics) = surfaces.first().ok_or("no margin computed")?;
+    let colours: Vec<ColorRGBA> = first_surface.thickness_mm.iter().map(|&t| convert::thickness_colour(t, 3.0)).collect();
+    let white = ColorRGBA { r: 1.0, g: 1.0, b: 1.0, a: 1.0 };
+    let margin_mesh = convert::triangle_marker(&first_surface.mesh, &robot_from_image, frame, stamp_ns, "margin", 0, white, Some(&colours));
+    let tumor_mesh = convert::triangle_marker(&tumor, &robot_from_image, frame, stamp_ns, "tumor", 1, ColorRGBA { r: 0.9, g: 0.15, b: 0.15, a: 1.0 }, None);
+    let mut clear = Marker { header: convert::header(frame, stamp_ns), action: Marker::DELETEALL, ..Default::default() };
+    clear.pose.orientation.w = 1.0;
+    let overlay = MarkerArray { markers: vec![clear, tumor_mesh.clone(), margin_mesh.clone(), convert::points_marker(&swab_copy, frame, stamp_ns)] };
+    let risks = surfaces
+        .iter()
+        .map(|(s, m)| MarginRisk {
+            header: convert::header(frame, stamp_ns),
+            tolerance: alpha,
+            overall_risk: m.risk,
+            overall_risk_upper: m.risk_upper_95,
+            n_registrations: m.members as u32,
+            method: m.method.to_string(),
+            margin_volume_cm3: m.margin_volume_cm3,
+            kidney_in_margin_cm3: m.kidney_in_margin_cm3,
+            mahalanobis_mean: m.shell_mahalanobis_mean,
+            mahalanobis_std: m.shell_mahalanobis_std,
+            registration_rmse_mm: result.registration.nominal_rmse_mm,
+            compute_time_s: elapsed,
+            vertex_thickness_mm: convert::per_marker_point(&s.mesh, &s.thickness_mm),
+            vertex_point_risk: convert::per_marker_point(&s.mesh, &s.point_risk),
+        })
+        .collect();
+    Ok(ComputeOutputs {
+        response: ComputeMarginResponse {
+            success: true,
+            message: format!("{} margin: risk {:.4} (alpha {alpha}) from {} swab points, Nr {nr}", first_metrics.method, first_metrics.risk, swab_copy.len()),
+            overall_risk: first_metrics.risk,
+            overall_risk_upper: first_metrics.risk_upper_95,
+            margin_volume_cm3: first_metrics.margin_volume_cm3,
+            registration_rmse_mm: result.registration.nominal_rmse_mm,
+            elapsed_s: elapsed,
+        },
+        margin_mesh,
+        tumor_mesh,
+        overlay,
+        risks,
+        registration: convert::registration_transform(&result.nominal.image_from_robot, frame, image_frame, stamp_ns),
+    })
+}
+
+/// Node state, independent of DDS.
+pub struct NodeCore {
+    pub params: NodeParams,
+    pub recorder: SwabRecorder,
+    pub journal: Option<SwabJournal>,
+    pub plan: Result<Arc<PlanBase>, String>,
+    pub state: &'static str,
+    pub message: String,
+    pub malformed: u64,
+    pub progress: Arc<AtomicU64>,
+    pub job: Option<JoinHandle<Result<ComputeOutputs, String>>>,
+    pub job_nr: usize,
+    pub last_frame: String,
+}
+
+impl NodeCore {
+    /// Open the journal (recovering an interrupted swab) and load the plan; a plan that
+    /// cannot be loaded is reported and refused at compute time, the node keeps serving.
+    pub fn new(params: NodeParams, base_dir: Option<&Path>) -> Self {
+        let mut recorder = SwabRecorder::new(params.swab.clone());
+        let journal = match SwabJournal::open(&params.resolve(&params.journal_dir, None)) {
+            Ok((j, rec)) => {
+                if !rec.points.is_empty() {
+                    tracing::info!("resumed {} swab points from {}", rec.points.len(), rec.from.as_ref().map(|p| p.display().to_string()).unwrap_or_default());
+                }
+                recorder.restore(rec.frame, rec.points);
+                Some(j)
+            }
+            Err(e) => {
+                tracing::error!("swab journal unavailable ({e}); points will not survive a restart");
+                None
+            }
+        };
+        let plan = load_plan(&params, base_dir).map(Arc::new).map_err(|e| e.to_string());
+        let (state, message) = match &plan {
+            Ok(_) => ("idle", String::new()),
+            Err(e) => {
+                tracing::error!("plan not loaded: {e}");
+                ("error", format!("plan not loaded: {e}"))
+            }
+        };
+        let last_frame = recorder.frame().unwrap_or("").to_string();
+        Self { params, recorder, journal, plan, state, message, malformed: 0, progress: Arc::new(AtomicU64::new(0)), job: None, job_nr: 0, last_frame }
+    }
+
+    pub fn on_pose(&mut self, msg: &PoseStamped) -> Verdict {
+        let s = convert::tool_sample(msg);
+        let v = self.recorder.offer(&s);
+        if v == Verdict::Accepted {
+            self.last_frame = s.frame_id.clone();
+            if let Some(j) = self.journal.as_mut() {
+                if let Err(e) = j.append(s.stamp_ns, &s.frame_id, &s.position_mm) {
+                    tracing::error!("journal write failed: {e}");
+                }
+            }
+        }
+        v
+    }
+
+    pub fn on_gate(&mut self, joy: &Joy) {
+        match joy.buttons.get(self.params.gate_button as usize) {
+            Some(1) => self.start_swab(),
+            Some(0) => self.stop_swab(),
+            _ => TriggerResponse::default(),
+        };
+    }
+
+    pub fn start_swab(&mut self) -> TriggerResponse {
+        self.recorder.set_recording(true);
+        if self.job.is_none() {
+            self.state = "recording";
+        }
+        TriggerResponse { success: true, message: format!("recording ({} points so far)", self.recorder.points().len()) }
+    }
+
+    pub fn stop_swab(&mut self) -> TriggerResponse {
+        self.recorder.set_recording(false);
+        if self.job.is_none() && self.state == "recording" {
+            self.state = "idle";
+        }
+        TriggerResponse { success: true, message: format!("stopped with {} points", self.recorder.points().len()) }
+    }
+
+    pub fn clear_swab(&mut self) -> TriggerResponse {
+        self.recorder.clear();
+        if let Some(j) = self.journal.take() {
+            match j.rotate() {
+                Ok(j) => self.journal = Some(j),
+                Err(e) => tracing::error!("could not start a new journal: {e}"),
+            }
+        }
+        TriggerResponse { success: true, message: "swab cleared (previous journal kept)".into() }
+    }
+
+    /// Start a computation, or refuse with a response saying why.
+    pub fn start_compute(&mut self, req: &ComputeMarginRequest, stamp_ns: i64) -> Result<(), ComputeMarginResponse> {
+        let refuse = |m: String| ComputeMarginResponse { success: false, message: m, ..Default::default() };
+        if self.job.is_some() {
+            return Err(refuse("a computation is already running; wait for its result".into()));
+        }
+        let base = self.plan.clone().map_err(|e| refuse(format!("cannot compute: {e}")))?;
+        let (alpha, nr, methods, seed) = checked_request(req, &self.params).map_err(refuse)?;
+        let n = self.recorder.points().len();
+        if n < self.params.min_points {
+            return Err(refuse(format!("too few swab points: {n} (need at least {})", self.params.min_points)));
+        }
+        let points = self.recorder.points().to_vec();
+        let frame = if self.params.frame_id.is_empty() { self.recorder.frame().unwrap_or(&self.last_frame).to_string() } else { self.params.frame_id.clone() };
+        let image_frame = self.params.image_frame.clone();
+        self.progress.store(0, Ordering::Relaxed);
+        let progress = self.progress.clone();
+        self.job_nr = nr;
+        self.state = "computing";
+        self.job = Some(std::thread::spawn(move || {
+            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| compute(&base, points, alpha, nr, methods, seed, &frame, &image_frame, stamp_ns, progress)))
+                .unwrap_or_else(|_| Err("internal error during the computation".into()))
+        }));
+        Ok(())
+    }
+
+    /// The finished computation, if any.
+    pub fn poll_compute(&mut self) -> Option<Result<ComputeOutputs, String>> {
+        if self.job.as_ref().is_some_and(|j| j.is_finished()) {
+            let j = self.job.take()?;
+            let r = j.join().unwrap_or_else(|_| Err("computation thread failed".into()));
+            match &r {
+                Ok(_) => {
+                    self.state = "done";
+                    self.message.clear();
+                }
+                Err(e) => {
+                    self.state = "error";
+                    self.message = e.clone();
+                }
+            }
+            if self.recorder.is_recording() {
+                self.state = "recording";
+            }
+            return Some(r);
+        }
+        None
+    }
+
+    pub fn status(&self, stamp_ns: i64) -> Status {
+        let progress = if self.job.is_some() && self.job_nr > 0 { (self.progress.load(Ordering::Relaxed) as f32 / self.job_nr as f32).min(1.0) } else { 0.0 };
+        Status {
+            header: convert::header(&self.last_frame, stamp_ns),
+            state: self.state.to_string(),
+            points: self.recorder.points().len() as u32,
+            dropped: (self.recorder.dropped.rejected() + self.malformed) as u32,
+            progress,
+            message: self.message.clone(),
+        }
+    }
+}
+
+pub fn now_ns() -> i64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos() as i64).unwrap_or(0)
+}
+
+/// Options of the DDS node.
+pub struct RunOptions {
+    pub namespace: String,
+    pub node_name: String,
+    pub remaps: std::collections::BTreeMap<String, String>,
+    pub replay: Option<PathBuf>,
+    pub replay_rate: f64,
+    pub base_dir: Option<PathBuf>,
+}
+
+pub mod dds;
+pub mod tools;

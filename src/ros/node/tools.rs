@@ -1,0 +1,171 @@
+//! DDS tools used by the CLI, the launch scripts and the tests: service calls, a latched
+//! topic reader, and bag playback into the graph.
+
+use std::time::{Duration, Instant};
+
+use ros2_client::{Context, ContextOptions, MessageTypeName, Name, NodeName, NodeOptions, ServiceTypeName};
+use serde::Serialize;
+
+use super::dds::{domain_id, reliable, service_mapping};
+use crate::bag::read_bag;
+use crate::ros::msgs::*;
+
+fn client_node(name: &str) -> Result<ros2_client::Node, String> {
+    let ctx = Context::with_options(ContextOptions::new().domain_id(domain_id())).map_err(|e| format!("DDS context: {e:?}"))?;
+    let mut node = ctx.new_node(NodeName::new("/", name).map_err(|e| format!("{e:?}"))?, NodeOptions::new().enable_rosout(false)).map_err(|e| format!("{e:?}"))?;
+    let spinner = node.spinner().map_err(|e| format!("{e:?}"))?;
+    std::thread::spawn(move || {
+        let _ = smol::block_on(spinner.spin());
+    });
+    Ok(node)
+}
+
+async fn with_timeout<T>(d: Duration, what: &str, f: impl std::future::Future<Output = Result<T, String>>) -> Result<T, String> {
+    let what = what.to_string();
+    smol::future::or(f, async move {
+        smol::Timer::after(d).await;
+        Err(format!("timed out after {:.0} s waiting for {what}", d.as_secs_f64()))
+    })
+    .await
+}
+
+/// Call a `std_srvs/srv/Trigger` service.
+pub fn call_trigger(service: &str, mapping: &str, timeout: Duration) -> Result<TriggerResponse, String> {
+    let mut node = client_node("safemargin_client")?;
+    let q = reliable(false, 10);
+    let client = node
+        .create_client::<TriggerRequest, TriggerResponse>(service_mapping(mapping), &Name::parse(service).map_err(|e| format!("{e:?}"))?, &ServiceTypeName::new("std_srvs", "Trigger"), q.clone(), q)
+        .map_err(|e| format!("{e:?}"))?;
+    smol::block_on(with_timeout(timeout, service, async {
+        client.wait_for_service(&node).await;
+        client.async_call_service(TriggerRequest::default()).await.map_err(|e| format!("{service}: {e:?}"))
+    }))
+}
+
+/// Call `~/compute_margin`.
+pub fn call_compute(service: &str, mapping: &str, req: ComputeMarginRequest, timeout: Duration) -> Result<ComputeMarginResponse, String> {
+    let mut node = client_node("safemargin_client")?;
+    let q = reliable(false, 10);
+    let client = node
+        .create_client::<ComputeMarginRequest, ComputeMarginResponse>(service_mapping(mapping), &Name::parse(service).map_err(|e| format!("{e:?}"))?, &ServiceTypeName::new("safemargin", "ComputeMargin"), q.clone(), q)
+        .map_err(|e| format!("{e:?}"))?;
+    smol::block_on(with_timeout(timeout, service, async {
+        client.wait_for_service(&node).await;
+        client.async_call_service(req).await.map_err(|e| format!("{service}: {e:?}"))
+    }))
+}
+
+/// What a late-joining console receives from the node's latched topics.
+#[derive(Debug, Serialize)]
+pub struct LatchedOutputs {
+    pub margin_mesh_points: usize,
+    pub margin_mesh_type: i32,
+    pub margin_mesh_frame: String,
+    pub risk: Option<MarginRiskSummary>,
+}
+
+#[derive(Debug, Serialize)]
+pub struct MarginRiskSummary {
+    pub tolerance: f64,
+    pub overall_risk: f64,
+    pub overall_risk_upper: f64,
+    pub method: String,
+    pub n_registrations: u32,
+    pub margin_volume_cm3: f64,
+    pub vertex_values: usize,
+}
+
+/// Join late (transient-local readers) and read the latched mesh and risk of `node_fqn`
+/// (e.g. `/safemargin`).
+pub fn read_latched(node_fqn: &str, timeout: Duration) -> Result<LatchedOutputs, String> {
+    let mut node = client_node("safemargin_console")?;
+    let base = node_fqn.trim_end_matches('/');
+    let q = reliable(true, 1);
+    let mt = node.create_topic(&Name::parse(&format!("{base}/margin_mesh")).map_err(|e| format!("{e:?}"))?, MessageTypeName::new("visualization_msgs", "Marker"), &q).map_err(|e| format!("{e:?}"))?;
+    let rt = node.create_topic(&Name::parse(&format!("{base}/margin_risk")).map_err(|e| format!("{e:?}"))?, MessageTypeName::new("safemargin", "MarginRisk"), &q).map_err(|e| format!("{e:?}"))?;
+    let msub = node.create_subscription::<Marker>(&mt, None).map_err(|e| format!("{e:?}"))?;
+    let rsub = node.create_subscription::<MarginRisk>(&rt, None).map_err(|e| format!("{e:?}"))?;
+    let start = Instant::now();
+    let mut mesh: Option<Marker> = None;
+    let mut risk: Option<MarginRisk> = None;
+    while start.elapsed() < timeout && (mesh.is_none() || risk.is_none()) {
+        if let Ok(Some((m, _))) = msub.take() {
+            mesh = Some(m);
+        }
+        if let Ok(Some((r, _))) = rsub.take() {
+            risk = Some(r);
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let mesh = mesh.ok_or_else(|| format!("no latched {base}/margin_mesh within {:.0} s", timeout.as_secs_f64()))?;
+    Ok(LatchedOutputs {
+        margin_mesh_points: mesh.points.len(),
+        margin_mesh_type: mesh.r#type,
+        margin_mesh_frame: mesh.header.frame_id.clone(),
+        risk: risk.map(|r| MarginRiskSummary {
+            tolerance: r.tolerance,
+            overall_risk: r.overall_risk,
+            overall_risk_upper: r.overall_risk_upper,
+            method: r.method,
+            n_registrations: r.n_registrations,
+            margin_volume_cm3: r.margin_volume_cm3,
+            vertex_values: r.vertex_thickness_mm.len(),
+        }),
+    })
+}
+
+/// Publish a bag's PoseStamped and Joy messages into the graph with their original timing
+/// (scaled by `rate`), waiting up to `wait_for_subscriber` for a reader first. Returns the
+/// number of messages published.
+pub fn play(bag: &std::path::Path, rate: f64, wait_for_subscriber: Duration) -> Result<usize, String> {
+    let (_, msgs) = read_bag(bag).map_err(|e| e.to_string())?;
+    let mut node = client_node("safemargin_player")?;
+    let mut pose_pubs = std::collections::HashMap::new();
+    let mut joy_pubs = std::collections::HashMap::new();
+    for m in &msgs {
+        let n = Name::parse(&m.topic).map_err(|e| format!("{e:?}"))?;
+        match m.type_name.as_str() {
+            "geometry_msgs/msg/PoseStamped" if !pose_pubs.contains_key(&m.topic) => {
+                let t = node.create_topic(&n, MessageTypeName::new("geometry_msgs", "PoseStamped"), &reliable(false, 100)).map_err(|e| format!("{e:?}"))?;
+                pose_pubs.insert(m.topic.clone(), node.create_publisher::<PoseStamped>(&t, None).map_err(|e| format!("{e:?}"))?);
+            }
+            "sensor_msgs/msg/Joy" if !joy_pubs.contains_key(&m.topic) => {
+                let t = node.create_topic(&n, MessageTypeName::new("sensor_msgs", "Joy"), &reliable(true, 100)).map_err(|e| format!("{e:?}"))?;
+                joy_pubs.insert(m.topic.clone(), node.create_publisher::<Joy>(&t, None).map_err(|e| format!("{e:?}"))?);
+            }
+            _ => {}
+        }
+    }
+    // Wait for subscribers (volatile readers only see what is published after matching).
+    let start = Instant::now();
+    while start.elapsed() < wait_for_subscriber && pose_pubs.keys().any(|t| node.subscription_count(t) == 0) {
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    std::thread::sleep(Duration::from_millis(500));
+    let t0 = msgs.first().map(|m| m.log_time_ns).unwrap_or(0);
+    let rate = if rate > 0.0 { rate } else { 1.0 };
+    let begin = Instant::now();
+    let mut sent = 0;
+    for m in &msgs {
+        let due = Duration::from_secs_f64(m.log_time_ns.saturating_sub(t0) as f64 / 1e9 / rate);
+        if let Some(wait) = due.checked_sub(begin.elapsed()) {
+            std::thread::sleep(wait);
+        }
+        if let Some(p) = pose_pubs.get(&m.topic) {
+            if let Ok(v) = decode_cdr::<PoseStamped>(&m.data) {
+                if p.publish(v).is_ok() {
+                    sent += 1;
+                }
+            }
+        } else if let Some(p) = joy_pubs.get(&m.topic) {
+            if let Ok(v) = decode_cdr::<Joy>(&m.data) {
+                if p.publish(v).is_ok() {
+                    sent += 1;
+                }
+            }
+        }
+    }
+    // Let reliable delivery finish before the process exits.
+    std::thread::sleep(Duration::from_millis(1000));
+    Ok(sent)
+}
