@@ -6,6 +6,8 @@
 //! safemargin_node call start_swab|stop_swab|clear_swab [--node /safemargin] [--timeout S]
 //! safemargin_node call compute_margin [--alpha A] [--nr N] [--method M] [--seed S] [--node /safemargin] [--timeout S]
 //! safemargin_node latched [--node /safemargin] [--timeout S]
+//! safemargin_node status [--node /safemargin] [--timeout S]
+//! safemargin_node inject [--topic /PSM1/measured_cp] [--frame PSM1_base]   (fault tests)
 //! ```
 
 use std::path::PathBuf;
@@ -51,6 +53,18 @@ fn run() -> Result<(), String> {
                 serde_json::to_string(&tools::call_trigger(&full, &mapping, timeout)?).map_err(|e| e.to_string())?
             };
             println!("{json}");
+            Ok(())
+        }
+        Some("status") => {
+            let st = tools::read_status(&node, timeout)?;
+            println!("{}", serde_json::to_string(&st).map_err(|e| e.to_string())?);
+            Ok(())
+        }
+        Some("inject") => {
+            let topic = flag::<String>(rest, "--topic")?.unwrap_or_else(|| "/PSM1/measured_cp".into());
+            let frame = flag::<String>(rest, "--frame")?.unwrap_or_else(|| "PSM1_base".into());
+            let n = tools::inject_bad_samples(&topic, &frame, timeout)?;
+            println!("{{\"sent\":{n}}}");
             Ok(())
         }
         Some("latched") => {

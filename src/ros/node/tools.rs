@@ -169,3 +169,55 @@ pub fn play(bag: &std::path::Path, rate: f64, wait_for_subscriber: Duration) -> 
     std::thread::sleep(Duration::from_millis(1000));
     Ok(sent)
 }
+
+/// Read the node's latched `~/status`.
+pub fn read_status(node_fqn: &str, timeout: Duration) -> Result<Status, String> {
+    let mut node = client_node("safemargin_status")?;
+    let base = node_fqn.trim_end_matches('/');
+    let t = node.create_topic(&Name::parse(&format!("{base}/status")).map_err(|e| format!("{e:?}"))?, MessageTypeName::new("safemargin", "Status"), &reliable(true, 1)).map_err(|e| format!("{e:?}"))?;
+    let sub = node.create_subscription::<Status>(&t, None).map_err(|e| format!("{e:?}"))?;
+    let start = Instant::now();
+    let mut last = None;
+    // Keep reading for a moment: the newest sample wins.
+    while start.elapsed() < timeout {
+        match sub.take() {
+            Ok(Some((s, _))) => last = Some(s),
+            _ => {
+                if last.is_some() && start.elapsed() > Duration::from_millis(1500) {
+                    break;
+                }
+                std::thread::sleep(Duration::from_millis(10));
+            }
+        }
+    }
+    last.ok_or_else(|| format!("no {base}/status within {:.0} s", timeout.as_secs_f64()))
+}
+
+/// Publish bad samples on a PoseStamped topic, for fault tests: a payload of another type
+/// (malformed CDR for the reader), NaN and infinite positions, stamp-0 samples, a wrong frame.
+pub fn inject_bad_samples(topic: &str, frame: &str, wait_for_subscriber: Duration) -> Result<usize, String> {
+    let mut node = client_node("safemargin_injector")?;
+    let n = Name::parse(topic).map_err(|e| format!("{e:?}"))?;
+    let t = node.create_topic(&n, MessageTypeName::new("geometry_msgs", "PoseStamped"), &reliable(false, 100)).map_err(|e| format!("{e:?}"))?;
+    let good = node.create_publisher::<PoseStamped>(&t, None).map_err(|e| format!("{e:?}"))?;
+    // Same topic and type name, but the payload is a (shorter) Joy: malformed for the reader.
+    let garbage = node.create_publisher::<Joy>(&t, None).map_err(|e| format!("{e:?}"))?;
+    let start = Instant::now();
+    while start.elapsed() < wait_for_subscriber && node.subscription_count(topic) == 0 {
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    std::thread::sleep(Duration::from_millis(500));
+    let stamp = Time { sec: 100, nanosec: 0 };
+    let pose = |x: f64, stamp: Time, frame: &str| PoseStamped { header: Header { stamp, frame_id: frame.into() }, pose: Pose { position: Point { x, y: 0.0, z: 0.0 }, orientation: Quaternion::default() } };
+    let mut sent = 0;
+    for i in 0..5 {
+        sent += garbage.publish(Joy { header: Header::default(), axes: vec![], buttons: vec![i] }).is_ok() as usize;
+        sent += good.publish(pose(f64::NAN, stamp, frame)).is_ok() as usize;
+        sent += good.publish(pose(f64::INFINITY, stamp, frame)).is_ok() as usize;
+        sent += good.publish(pose(0.01 * i as f64, Time::default(), frame)).is_ok() as usize;
+        sent += good.publish(pose(0.02 * i as f64, stamp, "some_other_frame")).is_ok() as usize;
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    std::thread::sleep(Duration::from_millis(1000));
+    Ok(sent)
+}
