@@ -86,3 +86,90 @@ fn unreadable_plan_files_are_reported_and_the_node_keeps_serving() {
     assert!(r["compute"]["message"].as_str().unwrap().contains("/nonexistent/kidney.seg.nrrd"));
     assert!(r["status"]["message"].as_str().unwrap().contains("plan not loaded"));
 }
+
+fn python() -> std::path::PathBuf {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let st = Command::new(root.join("scripts/setup-python.sh")).status().expect("run scripts/setup-python.sh");
+    assert!(st.success(), "scripts/setup-python.sh failed");
+    root.join("target/pyenv/bin/python")
+}
+
+#[test]
+fn a_cyclonedds_client_calls_the_services_and_joins_late() {
+    python();
+    let r = scenario("cyclone_client");
+    assert_eq!(r["start"]["success"], true, "Trigger through rmw_cyclonedds-style request/reply");
+    assert_eq!(r["stop"]["success"], true);
+    assert_eq!(r["compute"]["success"], true, "{}", r["compute"]);
+    let late = &r["late"];
+    assert_eq!(late["marker_type"], 11);
+    let pts = late["marker_points"].as_u64().unwrap();
+    assert!(pts > 0 && pts % 3 == 0);
+    assert!(late["risk"].as_f64().unwrap() <= late["tolerance"].as_f64().unwrap());
+    assert_eq!(late["vertex_values"].as_u64().unwrap(), pts);
+}
+
+#[test]
+fn bags_interoperate_with_rosbags_and_mcap_ros2() {
+    let py = python();
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let script = root.join("tests/interop/bag_interop.py");
+    // Ours, read by rosbags and by mcap + mcap_ros2.
+    let out = Command::new(&py).arg(&script).arg("read").arg(root.join("bags/phantom_swab")).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let (info, msgs) = safemargin::bag::read_bag(&root.join("bags/phantom_swab")).unwrap();
+    let first: safemargin::ros::msgs::PoseStamped = msgs.iter().find(|m| m.topic == "/PSM1/measured_cp").map(|m| safemargin::ros::msgs::decode_cdr(&m.data).unwrap()).unwrap();
+    for reader in ["rosbags", "mcap"] {
+        for (topic, _, n) in &info.topics {
+            assert_eq!(v[reader]["counts"][topic].as_u64(), Some(*n), "{reader} {topic}");
+        }
+        let fp = &v[reader]["first_pose"];
+        assert_eq!(fp[0].as_f64().unwrap(), first.pose.position.x, "{reader}");
+        assert_eq!(fp[3], "PSM1_base");
+    }
+    // Written by rosbags (zstd chunks, NAME.mcap), read by us.
+    let dir = tempfile::tempdir().unwrap();
+    let bag = dir.path().join("pybag");
+    let out = Command::new(&py).arg(&script).arg("write").arg(&bag).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let (info, msgs) = safemargin::bag::read_bag(&bag).unwrap();
+    assert_eq!(info.messages, 102);
+    let poses: Vec<safemargin::ros::msgs::PoseStamped> = msgs.iter().filter(|m| m.type_name == "geometry_msgs/msg/PoseStamped").map(|m| safemargin::ros::msgs::decode_cdr(&m.data).unwrap()).collect();
+    assert_eq!(poses.len(), 100);
+    assert!((poses[42].pose.position.x - 0.042).abs() < 1e-12);
+    assert_eq!(poses[42].header.frame_id, "PSM1_base");
+    let joys: Vec<safemargin::ros::msgs::Joy> = msgs.iter().filter(|m| m.type_name == "sensor_msgs/msg/Joy").map(|m| safemargin::ros::msgs::decode_cdr(&m.data).unwrap()).collect();
+    assert_eq!(joys.iter().map(|j| j.buttons.clone()).collect::<Vec<_>>(), vec![vec![1], vec![0]]);
+}
+
+#[test]
+fn the_node_replays_a_bag_through_the_live_code_path() {
+    let r = scenario("replay");
+    assert_eq!(r["compute"]["success"], true, "{}", r["compute"]);
+    // The bag fed in log-time order through the library's recorder with the same gate and
+    // filter gives exactly the node's count.
+    use safemargin::ros::msgs::{decode_cdr, Joy, PoseStamped};
+    let (_, msgs) = safemargin::bag::read_bag(&Path::new(env!("CARGO_MANIFEST_DIR")).join("bags/phantom_swab")).unwrap();
+    let mut rec = safemargin::swab::SwabRecorder::new(safemargin::ros::params::NodeParams::default().swab);
+    for m in &msgs {
+        if m.topic == "/console/coag" {
+            let j: Joy = decode_cdr(&m.data).unwrap();
+            rec.set_recording(j.buttons[0] == 1);
+        } else {
+            rec.offer(&safemargin::ros::convert::tool_sample(&decode_cdr::<PoseStamped>(&m.data).unwrap()));
+        }
+    }
+    let expect = rec.points().len();
+    assert!(expect > 500);
+    assert!(r["compute"]["message"].as_str().unwrap().contains(&format!("from {expect} swab points")), "{} (expected {expect})", r["compute"]["message"]);
+}
+
+#[test]
+fn bag_record_captures_a_played_bag_completely() {
+    let r = scenario("record");
+    let topics = r["recorded"]["topics"].as_array().unwrap();
+    let count = |name: &str| topics.iter().find(|t| t[0] == name).map(|t| t[2].as_u64().unwrap()).unwrap_or(0);
+    assert_eq!(count("/PSM1/measured_cp"), 703, "every reliable sample recorded: {topics:?}");
+    assert_eq!(count("/console/coag"), 3);
+}

@@ -125,6 +125,17 @@ enum BagCommand {
         #[arg(long, default_value_t = 1)]
         case_seed: u64,
     },
+    /// Record kinematics topics from the ROS graph (types PoseStamped, PointStamped, Joy).
+    Record {
+        #[arg(long)]
+        out: PathBuf,
+        /// Seconds to record.
+        #[arg(long, default_value_t = 10.0)]
+        duration: f64,
+        /// Topics as NAME:TYPE, e.g. /PSM1/measured_cp:geometry_msgs/msg/PoseStamped.
+        #[arg(required = true)]
+        topics: Vec<String>,
+    },
     /// Summarise a bag (directory or .mcap).
     Info {
         bag: PathBuf,
@@ -423,6 +434,14 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 BagCommand::Make { out, case_seed } => {
                     let info = safemargin::ros::demo_bag::write_phantom_bag(&out, case_seed)?;
                     println!("wrote {} ({} messages: {})", out.display(), info.messages, info.topics.iter().map(|t| format!("{} {} ×{}", t.0, t.1, t.2)).collect::<Vec<_>>().join(", "));
+                }
+                BagCommand::Record { out, duration, topics } => {
+                    let pairs: Vec<(String, String)> = topics
+                        .iter()
+                        .map(|t| t.split_once(':').map(|(a, b)| (a.to_string(), b.to_string())).ok_or_else(|| anyhow::anyhow!("topic '{t}' must be NAME:TYPE")))
+                        .collect::<anyhow::Result<_>>()?;
+                    let n = safemargin::ros::node::tools::record(&out, &pairs, std::time::Duration::from_secs_f64(duration)).map_err(anyhow::Error::msg)?;
+                    println!("recorded {n} messages into {}", out.display());
                 }
                 BagCommand::Info { bag, json } => {
                     let (info, _) = safemargin::bag::read_bag(&bag)?;

@@ -221,3 +221,61 @@ pub fn inject_bad_samples(topic: &str, frame: &str, wait_for_subscriber: Duratio
     std::thread::sleep(Duration::from_millis(1000));
     Ok(sent)
 }
+
+/// Record kinematics topics (`geometry_msgs/msg/PoseStamped`, `geometry_msgs/msg/PointStamped`,
+/// `sensor_msgs/msg/Joy`) from the graph into a new rosbag2 MCAP bag for `duration`.
+/// `topics` are `NAME:TYPE` pairs. Returns the number of messages recorded.
+pub fn record(out: &std::path::Path, topics: &[(String, String)], duration: Duration) -> Result<usize, String> {
+    use crate::bag::{qos_yaml, BagWriter, TopicSpec};
+    let mut node = client_node("safemargin_recorder")?;
+    let mut specs = Vec::new();
+    enum Sub {
+        Pose(ros2_client::Subscription<PoseStamped>),
+        Point(ros2_client::Subscription<PointStamped>),
+        Joy(ros2_client::Subscription<Joy>),
+    }
+    let mut subs = Vec::new();
+    for (name, ty) in topics {
+        let n = Name::parse(name).map_err(|e| format!("{name}: {e:?}"))?;
+        let (schema, pkg, tn, transient) = match ty.as_str() {
+            "geometry_msgs/msg/PoseStamped" => (definitions::pose_stamped(), "geometry_msgs", "PoseStamped", false),
+            "geometry_msgs/msg/PointStamped" => (definitions::point_stamped(), "geometry_msgs", "PointStamped", false),
+            "sensor_msgs/msg/Joy" => (definitions::joy(), "sensor_msgs", "Joy", true),
+            other => return Err(format!("cannot record type {other} (PoseStamped, PointStamped, Joy)")),
+        };
+        let t = node.create_topic(&n, MessageTypeName::new(pkg, tn), &reliable(transient, 100)).map_err(|e| format!("{e:?}"))?;
+        subs.push((
+            name.clone(),
+            match tn {
+                "PoseStamped" => Sub::Pose(node.create_subscription(&t, None).map_err(|e| format!("{e:?}"))?),
+                "PointStamped" => Sub::Point(node.create_subscription(&t, None).map_err(|e| format!("{e:?}"))?),
+                _ => Sub::Joy(node.create_subscription(&t, None).map_err(|e| format!("{e:?}"))?),
+            },
+        ));
+        specs.push(TopicSpec { name: name.clone(), type_name: ty.clone(), schema, qos_yaml: qos_yaml(true, transient, 100) });
+    }
+    let mut w = BagWriter::create(out, &specs, false).map_err(|e| e.to_string())?;
+    let start = Instant::now();
+    let mut n = 0usize;
+    while start.elapsed() < duration {
+        let mut any = false;
+        for (name, sub) in &subs {
+            let bytes = match sub {
+                Sub::Pose(s) => s.take().ok().flatten().map(|(m, _)| encode_cdr(&m)),
+                Sub::Point(s) => s.take().ok().flatten().map(|(m, _)| encode_cdr(&m)),
+                Sub::Joy(s) => s.take().ok().flatten().map(|(m, _)| encode_cdr(&m)),
+            };
+            if let Some(Ok(b)) = bytes {
+                let t = super::now_ns().max(0) as u64;
+                w.write(name, t, t, &b).map_err(|e| e.to_string())?;
+                n += 1;
+                any = true;
+            }
+        }
+        if !any {
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    }
+    w.finish().map_err(|e| e.to_string())?;
+    Ok(n)
+}
