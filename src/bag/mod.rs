@@ -369,6 +369,26 @@ mod tests {
     }
 
     #[test]
+    fn humble_style_metadata_version_5_is_read() {
+        let d = tempfile::tempdir().unwrap();
+        let bag = d.path().join("old");
+        let mut w = BagWriter::create(&bag, &spec(), false).unwrap();
+        w.write("/a", 5, 5, &[0, 1, 0, 0, 9]).unwrap();
+        w.finish().unwrap();
+        // Humble writes version 5 with offered_qos_profiles as a YAML string and the file
+        // path prefixed by the bag directory name.
+        std::fs::write(
+            bag.join("metadata.yaml"),
+            "rosbag2_bagfile_information:\n  version: 5\n  storage_identifier: mcap\n  relative_file_paths:\n    - old/old_0.mcap\n  duration:\n    nanoseconds: 0\n  starting_time:\n    nanoseconds_since_epoch: 5\n  message_count: 1\n  topics_with_message_count:\n    - topic_metadata:\n        name: /a\n        type: std_msgs/msg/String\n        serialization_format: cdr\n        offered_qos_profiles: \"- history: 3\\n  depth: 0\\n\"\n      message_count: 1\n  compression_format: \"\"\n  compression_mode: \"\"\n",
+        )
+        .unwrap();
+        let (info, msgs) = read_bag(&bag).unwrap();
+        assert_eq!(info.metadata_version, Some(5));
+        assert_eq!(msgs.len(), 1);
+        assert_eq!(msgs[0].data, vec![0, 1, 0, 0, 9]);
+    }
+
+    #[test]
     fn hostile_metadata_is_rejected() {
         let d = tempfile::tempdir().unwrap();
         std::fs::write(d.path().join("metadata.yaml"), "rosbag2_bagfile_information:\n  version: 5\n  storage_identifier: mcap\n  relative_file_paths: [../../etc/passwd]\n").unwrap();
