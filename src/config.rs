@@ -69,11 +69,16 @@ pub struct RegistrationConfig {
     pub nominal: NominalOptions,
     /// Point-to-point only: the target vertices (randomly downsampled, reproducibly).
     pub target_points: TargetPoints,
+    /// Point-to-plane ensemble: cell size (mm) of the O(1) signed-distance grid around the
+    /// swab (≈ 40× faster ICP). `null` (default) uses the exact closest point on the mesh:
+    /// the grid's members differ by ~0.07 mm RMS at the tumor and its spread is ~1 % smaller,
+    /// so it is opt-in until it is made exact.
+    pub ensemble_grid_mm: Option<f64>,
 }
 
 impl Default for RegistrationConfig {
     fn default() -> Self {
-        Self { icp: IcpOptions::default(), nominal: NominalOptions::default(), target_points: TargetPoints::ALL }
+        Self { icp: IcpOptions::default(), nominal: NominalOptions::default(), target_points: TargetPoints::ALL, ensemble_grid_mm: None }
     }
 }
 
@@ -258,6 +263,11 @@ impl Config {
         }
         if let Some(x) = tp.fraction.filter(|&x| !(x > 0.0 && x <= 1.0)) {
             return Err(ConfigError::field("registration.target_points.fraction", x, "must be in (0, 1]"));
+        }
+        if let Some(h) = self.registration.ensemble_grid_mm {
+            if !(h >= 0.1 && h <= 5.0) {
+                return Err(ConfigError::field("registration.ensemble_grid_mm", h, "must be in [0.1, 5] mm (or null)"));
+            }
         }
         let n = &self.registration.nominal;
         if n.min_points < 6 {

@@ -237,9 +237,29 @@ impl Plan {
         Ok(register_nominal(&self.swab_robot, target, &self.guess, &self.config.registration.icp, &self.config.registration.nominal)?)
     }
 
-    /// II-B: the registration ensemble around the nominal registration.
+    /// The region the ensemble's swab can reach (mm beyond the registered swab): the
+    /// largest perturbation displacement over the swab plus 4σ of noise plus 3 mm.
+    pub fn ensemble_reach_mm(&self, swab_image: &[Point3]) -> f64 {
+        let c = crate::registration::centroid(swab_image);
+        let r = swab_image.iter().map(|p| (p - c).norm()).fold(0.0, f64::max);
+        let e = &self.config.ensemble;
+        let rot = crate::math::Vector3::from(e.perturb_rotation_deg).norm().to_radians();
+        let tr = crate::math::Vector3::from(e.perturb_translation_mm).norm();
+        rot * r + tr + 4.0 * e.noise_sd_mm + 3.0
+    }
+
+    /// II-B: the registration ensemble around the nominal registration. With point-to-plane
+    /// ICP and `ensemble_grid_mm` set, members query the O(1) nearest-triangle grid.
     pub fn ensemble(&self, target: &dyn Target, nominal: &Nominal, progress: &dyn Progress) -> Result<Ensemble> {
         let swab_image: Vec<Point3> = self.swab_robot.iter().map(|p| nominal.image_from_robot * p).collect();
+        let grid = match (self.config.registration.icp.metric, self.config.registration.ensemble_grid_mm) {
+            (IcpMetric::PointToPlane, Some(h)) => Some(crate::registration::grid::GridTarget::around(&self.case.surface, &swab_image, self.ensemble_reach_mm(&swab_image), h)?),
+            _ => None,
+        };
+        let target: &dyn Target = match &grid {
+            Some(g) => g,
+            None => target,
+        };
         progress.phase("ensemble", self.config.ensemble.n_registrations as u64);
         let tick = || progress.tick();
         let e = ensemble::run(&swab_image, target, &self.config.ensemble, &self.config.registration.icp, nominal.fit.rmse_mm, self.config.seed, true, Some(&tick))?;

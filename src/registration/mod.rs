@@ -2,6 +2,7 @@
 //! ensemble (II-B).
 
 pub mod ensemble;
+pub mod grid;
 pub mod icp;
 pub mod io;
 pub mod target;
