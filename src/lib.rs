@@ -10,6 +10,7 @@
 
 pub mod app;
 pub mod bag;
+pub mod bench;
 pub mod config;
 pub mod error;
 pub mod margin;

@@ -142,6 +142,14 @@ impl Case {
         Self::assemble(source, source_geometry, kidney, tumor, surface, smoothing)
     }
 
+    /// From kidney and tumor masks already on one grid (e.g. a tumor implanted in memory).
+    pub fn from_masks(source: CaseSource, kidney: Mask, tumor: Mask, smoothing: usize) -> Result<Self> {
+        check_tumor_not_at_edge(&tumor)?;
+        let source_geometry = kidney.geometry.clone();
+        let (kidney, tumor) = crop_pair(&kidney, &tumor, 10.0)?;
+        Self::assemble(source, source_geometry, kidney, tumor, None, smoothing)
+    }
+
     fn assemble(source: CaseSource, source_geometry: Geometry, kidney: Mask, tumor: Mask, surface: Option<TriMesh>, smoothing: usize) -> Result<Self> {
         let surface = match surface {
             Some(s) => s,

@@ -99,6 +99,19 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Time the pipeline per phase (built-in phantom, or the shipped kidney with --real).
+    Bench {
+        /// Implant a 25 mm tumor into this kidney segmentation instead of the phantom.
+        #[arg(long)]
+        real: Option<PathBuf>,
+        #[arg(long, default_value = "right kidney")]
+        real_segment: String,
+        /// Also time writing every output.
+        #[arg(long)]
+        outputs: bool,
+        #[command(flatten)]
+        common: Common,
+    },
     /// rosbag2 MCAP bags: make the phantom bag, summarise, play into the graph.
     Bag {
         #[command(subcommand)]
@@ -425,6 +438,30 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     s.exposed_area_mm2,
                     s.files.join(", ")
                 );
+            }
+            Ok(())
+        }
+        Command::Bench { real, real_segment, outputs, common } => {
+            init_logging(true);
+            let config = common.config()?;
+            let r = safemargin::bench::run(config, real.as_deref().map(|p| (p, real_segment.as_str())), outputs)?;
+            if common.json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                println!("case: {} | Nr {} | {} swab points | {} to {} target points | grid {} mm | {} threads on {} ({} logical CPUs, {:.0} GiB)",
+                    r.case, r.n_registrations, r.swab_points, r.metric, r.target_points, r.spacing_mm, r.machine.threads, r.machine.cpu, r.machine.logical_cpus, r.machine.memory_gib);
+                println!("  load + surface        {:8.2} s", r.load_and_surface_s);
+                println!("  nominal registration  {:8.2} s", r.nominal_registration_s);
+                println!("  ensemble              {:8.2} s  ({:.0} registrations/s, {:.1} ICP iterations each{})", r.ensemble_s, r.registrations_per_s, r.mean_icp_iterations,
+                    r.ensemble_grid_mm.map(|h| format!(", {h} mm distance grid")).unwrap_or_default());
+                println!("  distance fields       {:8.2} s", r.distance_fields_s);
+                for m in &r.margins {
+                    println!("  growth ({:<8})      {:8.2} s  ({} iterations, risk {:.4}, {:.2} cm³)", m.method, m.seconds, m.iterations, m.risk, m.margin_volume_cm3);
+                }
+                if outputs {
+                    println!("  outputs               {:8.2} s", r.outputs_s);
+                }
+                println!("  end to end            {:8.2} s, peak memory {:.0} MiB", r.end_to_end_s, r.peak_rss_mib);
             }
             Ok(())
         }
