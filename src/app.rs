@@ -27,18 +27,19 @@ pub fn load_config(preset: Preset, file: Option<&Path>) -> std::result::Result<C
     let mut merged = serde_yaml_ng::to_value(&base).map_err(|e| ferr(e.to_string()))?;
     let over: serde_yaml_ng::Value = serde_yaml_ng::from_str(&text).map_err(|e| ferr(e.to_string()))?;
     if !over.is_null() {
-        merge(&mut merged, over);
+        merge_yaml(&mut merged, over);
     }
     serde_yaml_ng::from_value(merged).map_err(|e| ferr(e.to_string()))
 }
 
-fn merge(base: &mut serde_yaml_ng::Value, over: serde_yaml_ng::Value) {
+/// Merge `over` into `base`: mappings key by key (recursively), anything else replaced.
+pub fn merge_yaml(base: &mut serde_yaml_ng::Value, over: serde_yaml_ng::Value) {
     use serde_yaml_ng::Value;
     match (base, over) {
         (Value::Mapping(b), Value::Mapping(o)) => {
             for (k, v) in o {
                 match b.get_mut(&k) {
-                    Some(slot) => merge(slot, v),
+                    Some(slot) => merge_yaml(slot, v),
                     None => {
                         b.insert(k, v);
                     }

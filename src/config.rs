@@ -171,7 +171,8 @@ pub enum Preset {
     /// Our defaults.
     Default,
     /// The paper's: Nr 25000, α 0.01, f_max 0.8, σ 1 mm, point-to-point ICP to 2 500
-    /// randomly downsampled vertices, Euclidean-nearest tumor point, f of the whole shell.
+    /// randomly downsampled vertices, Euclidean-nearest tumor point, f of the whole shell
+    /// (and a 30 mm working-grid padding, which its thicker margins need).
     Paper,
 }
 
@@ -187,6 +188,8 @@ impl Config {
             c.margin.transfer_base = TransferBase::Shell;
             c.registration.icp.metric = IcpMetric::PointToPoint;
             c.registration.target_points = TargetPoints::count(2500);
+            // The paper's rules grow much thicker margins (see README): room for them.
+            c.grid.roi_padding_mm = 30.0;
         }
         c
     }

@@ -167,7 +167,7 @@ pub fn load_params(files: &[PathBuf], overrides: &[(String, String)], node_name:
         let mut found = false;
         for section in ["/**", node_name, &format!("/{node_name}")] {
             if let Some(p) = doc.get(section).and_then(|s| s.get("ros__parameters")) {
-                merge_into(&mut merged, p.clone());
+                crate::app::merge_yaml(&mut merged, p.clone());
                 found = true;
             }
         }
@@ -182,23 +182,6 @@ pub fn load_params(files: &[PathBuf], overrides: &[(String, String)], node_name:
     let p: NodeParams = serde_yaml_ng::from_value(merged).map_err(|e| ConfigError::field("parameters", "", e.to_string()))?;
     p.validate()?;
     Ok(p)
-}
-
-fn merge_into(base: &mut serde_yaml_ng::Value, over: serde_yaml_ng::Value) {
-    use serde_yaml_ng::Value;
-    match (base, over) {
-        (Value::Mapping(b), Value::Mapping(o)) => {
-            for (k, v) in o {
-                match b.get_mut(&k) {
-                    Some(slot) => merge_into(slot, v),
-                    None => {
-                        b.insert(k, v);
-                    }
-                }
-            }
-        }
-        (slot, v) => *slot = v,
-    }
 }
 
 impl NodeParams {
