@@ -139,22 +139,25 @@ pub fn parse_ros_args(args: &[String]) -> Result<RosArgs, ConfigError> {
 }
 
 fn set_dotted(root: &mut serde_yaml_ng::Value, key: &str, value: serde_yaml_ng::Value) {
-    let mut cur = root;
-    let parts: Vec<&str> = key.split('.').collect();
-    for (n, p) in parts.iter().enumerate() {
-        if !cur.is_mapping() {
-            *cur = serde_yaml_ng::Value::Mapping(Default::default());
+    use serde_yaml_ng::{Mapping, Value};
+    match key.split_once('.') {
+        None => {
+            if !root.is_mapping() {
+                *root = Value::Mapping(Mapping::new());
+            }
+            if let Value::Mapping(m) = root {
+                m.insert(Value::String(key.to_string()), value);
+            }
         }
-        let map = cur.as_mapping_mut().expect("just made a mapping");
-        let k = serde_yaml_ng::Value::String(p.to_string());
-        if n + 1 == parts.len() {
-            map.insert(k, value);
-            return;
+        Some((head, rest)) => {
+            if !root.is_mapping() {
+                *root = Value::Mapping(Mapping::new());
+            }
+            if let Value::Mapping(m) = root {
+                let child = m.entry(Value::String(head.to_string())).or_insert_with(|| Value::Mapping(Mapping::new()));
+                set_dotted(child, rest, value);
+            }
         }
-        if !map.contains_key(&k) {
-            map.insert(k.clone(), serde_yaml_ng::Value::Mapping(Default::default()));
-        }
-        cur = map.get_mut(&k).expect("inserted above");
     }
 }
 

@@ -178,7 +178,7 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
             if started.elapsed() < due {
                 break;
             }
-            let m = replay.pop().expect("checked non-empty");
+            let Some(m) = replay.pop() else { break };
             if m.topic == cp_name {
                 match decode_cdr::<PoseStamped>(&m.data) {
                     Ok(ps) => {
