@@ -44,12 +44,31 @@ fn bag_replay_compute_and_late_console() {
     let risk = &l["risk"];
     assert!(risk["overall_risk"].as_f64().unwrap() <= risk["tolerance"].as_f64().unwrap());
     assert_eq!(risk["vertex_values"].as_u64().unwrap(), pts, "per-vertex values aligned with the mesh points");
+    // ~/registration is the nominal registration, in metres: compare with the phantom's truth.
+    let reg = &l["registration"];
+    assert_eq!(reg[0], "PSM1_base");
+    assert_eq!(reg[1], "ct");
+    let truth = safemargin::phantom::ground_truth_robot_from_image(1);
+    let t = truth.translation.vector / 1000.0;
+    for a in 0..3 {
+        assert!((reg[2][a].as_f64().unwrap() - t[a]).abs() < 2e-3, "translation {} vs {} m", reg[2], t);
+    }
+    let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(reg[3][3].as_f64().unwrap(), reg[3][0].as_f64().unwrap(), reg[3][1].as_f64().unwrap(), reg[3][2].as_f64().unwrap()));
+    let published = nalgebra::Isometry3::from_parts(nalgebra::Translation3::new(reg[2][0].as_f64().unwrap() * 1000.0, reg[2][1].as_f64().unwrap() * 1000.0, reg[2][2].as_f64().unwrap() * 1000.0), q);
+    // A swab patch constrains rotation about its normal weakly (about 1 deg here); what the
+    // surgeon sees is the tumor: it must land within the registration's error there.
+    let case = safemargin::pipeline::Case::phantom(&safemargin::phantom::TumorPlacement::default(), 1, 10).unwrap();
+    let c = case.tumor_centre();
+    let off = (published * c - truth * c).norm();
+    assert!(off < 1.5, "tumor centre {off} mm off in the robot frame");
+    assert!(q.angle_to(&truth.rotation).to_degrees() < 3.0, "rotation off by {} deg", q.angle_to(&truth.rotation).to_degrees());
     // 703 poses in the bag: 100 approach samples before the pedal (5 with stamp 0), 553 on
     // the swab, 50 after release. Recording is gated by the pedal.
     let st = &r["status"];
     let n = st["points"].as_u64().unwrap();
     assert!((500..=553).contains(&n), "accepted {n} of 553 swab samples");
     assert_eq!(st["state"], "done");
+    assert_eq!(l["swab_points"].as_u64(), Some(n), "~/swab carries the accumulated points");
 }
 
 #[test]

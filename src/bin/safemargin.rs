@@ -26,8 +26,10 @@ struct Cli {
 enum Command {
     /// Built-in phantom end to end; prints the variable vs uniform comparison.
     Demo {
-        #[arg(long, default_value = "safemargin-demo")]
-        out: PathBuf,
+        /// Output directory (default `safemargin-demo`, replaced on each run; an explicit
+        /// --out that exists needs --overwrite).
+        #[arg(long)]
+        out: Option<PathBuf>,
         /// Seed of the phantom and its simulated swab (--seed drives the ensemble).
         #[arg(long, default_value_t = 1)]
         case_seed: u64,
@@ -381,7 +383,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             init_logging(common.quiet || common.json);
             let config = common.config()?;
             let bars = Bars { bar: Default::default(), hidden: common.quiet || common.json };
-            let s = app::demo(config, case_seed, &out, common.overwrite, &bars, &command_line)?;
+            let (out, overwrite) = match out {
+                Some(o) => (o, common.overwrite),
+                None => (PathBuf::from("safemargin-demo"), true),
+            };
+            let s = app::demo(config, case_seed, &out, overwrite, &bars, &command_line)?;
             print_run(&s, common.json, common.quiet)
         }
         Command::Plan { segmentation, kidney_segment, tumor_segment, tumor_file, surface, swab, guess, truth, out, common } => {

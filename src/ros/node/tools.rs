@@ -62,6 +62,10 @@ pub struct LatchedOutputs {
     pub margin_mesh_type: i32,
     pub margin_mesh_frame: String,
     pub risk: Option<MarginRiskSummary>,
+    /// `~/registration`: parent frame, child frame, translation (m), rotation (x, y, z, w).
+    pub registration: Option<(String, String, [f64; 3], [f64; 4])>,
+    /// Points in the latched `~/swab` cloud.
+    pub swab_points: Option<u32>,
 }
 
 #[derive(Debug, Serialize)]
@@ -83,17 +87,34 @@ pub fn read_latched(node_fqn: &str, timeout: Duration) -> Result<LatchedOutputs,
     let q = reliable(true, 1);
     let mt = node.create_topic(&Name::parse(&format!("{base}/margin_mesh")).map_err(|e| format!("{e:?}"))?, MessageTypeName::new("visualization_msgs", "Marker"), &q).map_err(|e| format!("{e:?}"))?;
     let rt = node.create_topic(&Name::parse(&format!("{base}/margin_risk")).map_err(|e| format!("{e:?}"))?, MessageTypeName::new("safemargin", "MarginRisk"), &q).map_err(|e| format!("{e:?}"))?;
+    let gt = node.create_topic(&Name::parse(&format!("{base}/registration")).map_err(|e| format!("{e:?}"))?, MessageTypeName::new("geometry_msgs", "TransformStamped"), &q).map_err(|e| format!("{e:?}"))?;
+    let st = node.create_topic(&Name::parse(&format!("{base}/swab")).map_err(|e| format!("{e:?}"))?, MessageTypeName::new("sensor_msgs", "PointCloud2"), &q).map_err(|e| format!("{e:?}"))?;
     let msub = node.create_subscription::<Marker>(&mt, None).map_err(|e| format!("{e:?}"))?;
     let rsub = node.create_subscription::<MarginRisk>(&rt, None).map_err(|e| format!("{e:?}"))?;
+    let gsub = node.create_subscription::<TransformStamped>(&gt, None).map_err(|e| format!("{e:?}"))?;
+    let ssub = node.create_subscription::<PointCloud2>(&st, None).map_err(|e| format!("{e:?}"))?;
     let start = Instant::now();
     let mut mesh: Option<Marker> = None;
     let mut risk: Option<MarginRisk> = None;
-    while start.elapsed() < timeout && (mesh.is_none() || risk.is_none()) {
-        if let Ok(Some((m, _))) = msub.take() {
+    let mut reg: Option<TransformStamped> = None;
+    let mut swab: Option<PointCloud2> = None;
+    // Drain every reader (the newest sample wins) until all four arrived, then a little longer.
+    let mut complete_at: Option<Instant> = None;
+    while start.elapsed() < timeout && complete_at.is_none_or(|t| t.elapsed() < Duration::from_millis(1000)) {
+        while let Ok(Some((m, _))) = msub.take() {
             mesh = Some(m);
         }
-        if let Ok(Some((r, _))) = rsub.take() {
+        while let Ok(Some((r, _))) = rsub.take() {
             risk = Some(r);
+        }
+        while let Ok(Some((g, _))) = gsub.take() {
+            reg = Some(g);
+        }
+        while let Ok(Some((c, _))) = ssub.take() {
+            swab = Some(c);
+        }
+        if complete_at.is_none() && mesh.is_some() && risk.is_some() && reg.is_some() && swab.is_some() {
+            complete_at = Some(Instant::now());
         }
         std::thread::sleep(Duration::from_millis(10));
     }
@@ -111,6 +132,12 @@ pub fn read_latched(node_fqn: &str, timeout: Duration) -> Result<LatchedOutputs,
             margin_volume_cm3: r.margin_volume_cm3,
             vertex_values: r.vertex_thickness_mm.len(),
         }),
+        registration: reg.map(|g| {
+            let t = g.transform.translation;
+            let q = g.transform.rotation;
+            (g.header.frame_id, g.child_frame_id, [t.x, t.y, t.z], [q.x, q.y, q.z, q.w])
+        }),
+        swab_points: swab.map(|c| c.width),
     })
 }
 
