@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use serde::Serialize;
 
 use crate::config::{Config, Preset};
-use crate::error::{ConfigError, Error, InputError, MarginError, Result};
+use crate::error::{ConfigError, Error, InputError, Result};
 use crate::margin::grow::risk_of_margin;
 use crate::margin::risk::wilson_upper;
 use crate::margin::{RiskModel, Roi};
@@ -159,11 +159,7 @@ pub fn phantom(inputs: &PhantomInputs, out: &Path, overwrite: bool) -> Result<Ph
             (k, t)
         }
     };
-    if let Some((lo, hi)) = tumor.bbox() {
-        if (0..3).any(|a| lo[a] == 0 || hi[a] == tumor.geometry.dims[a]) {
-            return Err(MarginError::TumorAtEdge { axis: 'i', index: 0 }.into());
-        }
-    }
+    crate::pipeline::check_tumor_not_at_edge(&tumor)?;
     let kidney_only: Vec<u8> = kidney.data.iter().zip(&tumor.data).map(|(&k, &t)| k & (t ^ 1)).collect();
     let organ = crate::volume::Mask { geometry: kidney.geometry.clone(), data: kidney.data.iter().zip(&tumor.data).map(|(&k, &t)| k | t).collect() };
     let surface = crate::mesh::extract_surface(&organ, inputs.smoothing);

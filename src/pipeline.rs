@@ -57,7 +57,8 @@ pub struct Case {
     pub surface: TriMesh,
 }
 
-fn check_tumor_not_at_edge(tumor: &Mask) -> std::result::Result<(), MarginError> {
+/// A tumor touching the image edge could need margin outside the image.
+pub fn check_tumor_not_at_edge(tumor: &Mask) -> std::result::Result<(), MarginError> {
     if let Some((lo, hi)) = tumor.bbox() {
         for a in 0..3 {
             let axis = ['i', 'j', 'k'][a];

@@ -107,20 +107,12 @@ fn reach_slack(roi: &Roi, corners: bool) -> f64 {
     roi.spacing_mm * 3f64.sqrt() / 2.0 * if corners { 2.0 } else { 1.0 } + 1e-9
 }
 
-/// Overall risk of a shell (fast path): the number of hitting members, and the shell
-/// voxels that were the first hit of some member.
-pub fn overall_hits_detail(roi: &Roi, model: &RiskModel, bounds: &[f64], shell: &[u32], corners: bool) -> (usize, Vec<u32>) {
-    let mut sorted: Vec<(f64, Point3, u32)> = shell.iter().map(|&i| (roi.dist_mm[i as usize], roi.geometry.world_of(i as usize), i)).collect();
-    sorted.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.2.cmp(&b.2)));
-    let pts: Vec<(f64, Point3)> = sorted.iter().map(|s| (s.0, s.1)).collect();
-    let offsets = sample_offsets(corners, roi.spacing_mm);
-    let (hits, first) = count_hits(model, bounds, reach_slack(roi, corners), &pts, &offsets, &roi.tumor_lookup());
-    (hits, first.into_iter().map(|p| sorted[p].2).collect())
-}
-
 /// Overall risk of a shell (fast path), as the number of hitting members.
 pub fn overall_hits(roi: &Roi, model: &RiskModel, bounds: &[f64], shell: &[u32], corners: bool) -> usize {
-    overall_hits_detail(roi, model, bounds, shell, corners).0
+    let mut sorted: Vec<(f64, Point3)> = shell.iter().map(|&i| (roi.dist_mm[i as usize], roi.geometry.world_of(i as usize))).collect();
+    sorted.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let offsets = sample_offsets(corners, roi.spacing_mm);
+    count_hits(model, bounds, reach_slack(roi, corners), &sorted, &offsets, &roi.tumor_lookup()).0
 }
 
 /// Members used to estimate which shell voxels are at risk (see [`TransferBase::AtRisk`]).

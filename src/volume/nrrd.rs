@@ -11,7 +11,7 @@ use std::io::Read;
 use std::path::{Path, PathBuf};
 
 use crate::error::VolumeError;
-use crate::math::{Matrix3, Matrix4, Point3};
+use crate::math::{Matrix3, Point3};
 use crate::volume::{Geometry, LabelData, LabelVolume, MAX_VOXELS};
 
 /// Longest header accepted.
@@ -473,11 +473,6 @@ pub fn to_bytes(geometry: &Geometry, layers: &[&[u8]], key_values: &[(String, St
     let gz = enc.finish().unwrap_or_default();
     out.extend_from_slice(&gz);
     out
-}
-
-/// Build the 4x4 LPS affine from header geometry (for tests and callers needing raw access).
-pub fn affine(g: &Geometry) -> Matrix4 {
-    g.world_from_index
 }
 
 /// Write bytes to a path.

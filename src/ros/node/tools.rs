@@ -29,30 +29,31 @@ async fn with_timeout<T>(d: Duration, what: &str, f: impl std::future::Future<Ou
     .await
 }
 
-/// Call a `std_srvs/srv/Trigger` service.
-pub fn call_trigger(service: &str, mapping: &str, timeout: Duration) -> Result<TriggerResponse, String> {
+/// Call a service once: wait until it is matched, send, await the reply (with a timeout).
+fn call<Req, Resp>(service: &str, mapping: &str, type_name: (&str, &str), req: Req, timeout: Duration) -> Result<Resp, String>
+where
+    Req: ros2_client::Message + Clone + 'static,
+    Resp: ros2_client::Message + 'static,
+{
     let mut node = client_node("safemargin_client")?;
     let q = reliable(false, 10);
     let client = node
-        .create_client::<TriggerRequest, TriggerResponse>(service_mapping(mapping), &Name::parse(service).map_err(|e| format!("{e:?}"))?, &ServiceTypeName::new("std_srvs", "Trigger"), q.clone(), q)
-        .map_err(|e| format!("{e:?}"))?;
-    smol::block_on(with_timeout(timeout, service, async {
-        client.wait_for_service(&node).await;
-        client.async_call_service(TriggerRequest::default()).await.map_err(|e| format!("{service}: {e:?}"))
-    }))
-}
-
-/// Call `~/compute_margin`.
-pub fn call_compute(service: &str, mapping: &str, req: ComputeMarginRequest, timeout: Duration) -> Result<ComputeMarginResponse, String> {
-    let mut node = client_node("safemargin_client")?;
-    let q = reliable(false, 10);
-    let client = node
-        .create_client::<ComputeMarginRequest, ComputeMarginResponse>(service_mapping(mapping), &Name::parse(service).map_err(|e| format!("{e:?}"))?, &ServiceTypeName::new("safemargin", "ComputeMargin"), q.clone(), q)
+        .create_client::<Req, Resp>(service_mapping(mapping), &Name::parse(service).map_err(|e| format!("{e:?}"))?, &ServiceTypeName::new(type_name.0, type_name.1), q.clone(), q)
         .map_err(|e| format!("{e:?}"))?;
     smol::block_on(with_timeout(timeout, service, async {
         client.wait_for_service(&node).await;
         client.async_call_service(req).await.map_err(|e| format!("{service}: {e:?}"))
     }))
+}
+
+/// Call a `std_srvs/srv/Trigger` service.
+pub fn call_trigger(service: &str, mapping: &str, timeout: Duration) -> Result<TriggerResponse, String> {
+    call(service, mapping, ("std_srvs", "Trigger"), TriggerRequest::default(), timeout)
+}
+
+/// Call `~/compute_margin`.
+pub fn call_compute(service: &str, mapping: &str, req: ComputeMarginRequest, timeout: Duration) -> Result<ComputeMarginResponse, String> {
+    call(service, mapping, ("safemargin", "ComputeMargin"), req, timeout)
 }
 
 /// What a late-joining console receives from the node's latched topics.
