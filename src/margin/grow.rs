@@ -10,7 +10,8 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::error::MarginError;
-use crate::margin::risk::{count_hits, sample_offsets, wilson_upper, NearestRule, RiskModel};
+use crate::margin::bricks::{displacement_bounds, linear_deviation_norms, Bricks, HitTest};
+use crate::margin::risk::{sample_offsets, wilson_upper, NearestRule, RiskModel};
 use crate::margin::{neighbours26, Roi};
 use crate::math::Point3;
 
@@ -108,25 +109,50 @@ fn reach_slack(roi: &Roi, corners: bool) -> f64 {
 }
 
 /// Overall risk of a shell (fast path), as the number of hitting members.
-pub fn overall_hits(roi: &Roi, model: &RiskModel, bounds: &[f64], shell: &[u32], corners: bool) -> usize {
-    let mut sorted: Vec<(f64, Point3)> = shell.iter().map(|&i| (roi.dist_mm[i as usize], roi.geometry.world_of(i as usize))).collect();
-    sorted.sort_by(|a, b| a.0.total_cmp(&b.0));
+pub fn overall_hits(roi: &Roi, model: &RiskModel, shell: &[u32], corners: bool) -> usize {
+    let (centre, _) = roi.bounding_ball();
+    let bricks = bricks_of(roi, shell);
     let offsets = sample_offsets(corners, roi.spacing_mm);
-    count_hits(model, bounds, reach_slack(roi, corners), &sorted, &offsets, &roi.tumor_lookup()).0
+    let lookup = roi.tumor_lookup();
+    let test = hit_test(roi, corners, &offsets, &lookup);
+    let lin = linear_deviation_norms(&model.affines);
+    let bounds = displacement_bounds(&model.affines, &lin, &centre, bricks.enclosing_radius(&centre) + test.offset_radius);
+    let slack = test.slack;
+    (0..model.len()).into_par_iter().filter(|&i| test.first_hit(&bricks, &model.affines[i], bounds[i] + slack, lin[i]).is_some()).count()
+}
+
+/// Per-member displacement bounds over a ball around the ROI centre, recomputed (with 1 mm
+/// to spare) only when the shell outgrows the ball.
+struct Reach {
+    centre: Point3,
+    radius: f64,
+    bounds: Vec<f64>,
+}
+
+impl Reach {
+    fn cover(&mut self, model: &RiskModel, lin: &[f64], needed: f64) {
+        if needed > self.radius {
+            self.radius = needed + 1.0;
+            self.bounds = displacement_bounds(&model.affines, lin, &self.centre, self.radius);
+        }
+    }
+}
+
+fn bricks_of(roi: &Roi, voxels: &[u32]) -> Bricks {
+    let mut b = Bricks::new(roi.spacing_mm);
+    for &v in voxels {
+        b.insert(roi.geometry.unlinear(v as usize), v, roi.geometry.world_of(v as usize), roi.dist_mm[v as usize]);
+    }
+    b.refresh();
+    b
+}
+
+fn hit_test<'a>(roi: &'a Roi, corners: bool, offsets: &'a [crate::math::Vector3], lookup: &'a crate::margin::risk::TumorLookup<'a>) -> HitTest<'a> {
+    HitTest { bits: crate::margin::bricks::bitset(&roi.tumor), offsets, offset_radius: offsets.iter().map(|o| o.norm()).fold(0.0, f64::max), slack: reach_slack(roi, corners), tumor: lookup }
 }
 
 /// Members used to estimate which shell voxels are at risk (see [`TransferBase::AtRisk`]).
 pub const AT_RISK_SAMPLE: usize = 1024;
-
-/// Does the voxel land inside the tumor under at least one of the first
-/// [`AT_RISK_SAMPLE`] members? A property of the voxel alone, computed once.
-fn voxel_at_risk(roi: &Roi, model: &RiskModel, bounds: &[f64], v: u32, offsets: &[crate::math::Vector3], slack: f64) -> bool {
-    let tumor = roi.tumor_lookup();
-    let x = roi.geometry.world_of(v as usize);
-    let d = roi.dist_mm[v as usize];
-    let m = model.len().min(AT_RISK_SAMPLE);
-    (0..m).any(|i| d <= bounds[i] + slack && offsets.iter().any(|o| tumor.contains(&crate::margin::risk::apply(&model.affines[i], &(x + o)))))
-}
 
 /// Initial analysed shell: voxels 26-adjacent to `solid` (tumor ∪ margin) and not in it.
 pub fn shell_of(roi: &Roi, solid: &[u8]) -> Result<Vec<u32>, MarginError> {
@@ -177,36 +203,27 @@ pub fn grow(roi: &Roi, model: &RiskModel, method: Method, opts: &GrowOptions, pr
     }
     let start = Instant::now();
     let n = model.len();
-    let (centre, radius) = roi.bounding_ball();
-    let bounds = model.displacement_bounds(&centre, radius);
     let slack = reach_slack(roi, opts.corners);
     let offsets = sample_offsets(opts.corners, roi.spacing_mm);
     let lookup = roi.tumor_lookup();
     let need_at_risk = opts.transfer_base == TransferBase::AtRisk;
-    let entry = |idx: u32| -> Entry {
-        let key = match method {
-            Method::Variable => roi.mahalanobis_d2(model, idx as usize, opts.nearest_rule),
-            Method::Uniform => roi.dist_mm[idx as usize],
+    let lin = linear_deviation_norms(&model.affines);
+    let test = hit_test(roi, opts.corners, &offsets, &lookup);
+    let key_of = |idx: u32| match method {
+        Method::Variable => roi.mahalanobis_d2(model, idx as usize, opts.nearest_rule),
+        Method::Uniform => roi.dist_mm[idx as usize],
+    };
+    // Ranking keys, and whether each voxel lands inside the tumor under one of the first
+    // AT_RISK_SAMPLE members (a property of the voxel alone, computed once).
+    let entries_of = |voxels: &[u32], bricks: &Bricks, bounds: &[f64]| -> Vec<Entry> {
+        let at_risk: std::collections::HashSet<u32> = if need_at_risk {
+            (0..n.min(AT_RISK_SAMPLE)).into_par_iter().flat_map_iter(|i| test.all_hits(bricks, &model.affines[i], bounds[i] + slack, lin[i])).collect()
+        } else {
+            Default::default()
         };
-        let at_risk = need_at_risk && voxel_at_risk(roi, model, &bounds, idx, &offsets, slack);
-        Entry { key, idx, at_risk }
-    };
-    let by_distance = |v: &[u32]| -> Vec<(f64, Point3, u32)> {
-        let mut s: Vec<(f64, Point3, u32)> = v.iter().map(|&i| (roi.dist_mm[i as usize], roi.geometry.world_of(i as usize), i)).collect();
-        s.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.2.cmp(&b.2)));
-        s
-    };
-    let scan = |a: &[f64; 12], bound: f64, sorted: &[(f64, Point3, u32)]| -> Option<u32> {
-        let reach = bound + slack;
-        for (d, x, i) in sorted {
-            if *d > reach {
-                return None;
-            }
-            if offsets.iter().any(|o| lookup.contains(&crate::margin::risk::apply(a, &(x + o)))) {
-                return Some(*i);
-            }
-        }
-        None
+        let mut e: Vec<Entry> = voxels.par_iter().map(|&idx| Entry { key: key_of(idx), idx, at_risk: at_risk.contains(&idx) }).collect();
+        sort_entries(&mut e);
+        e
     };
 
     let mut state: Vec<u8> = roi.tumor.iter().map(|&t| if t != 0 { TUMOR } else { FREE }).collect();
@@ -214,22 +231,26 @@ pub fn grow(roi: &Roi, model: &RiskModel, method: Method, opts: &GrowOptions, pr
     for &s in &shell0 {
         state[s as usize] = SHELL;
     }
-    let mut shell: Vec<Entry> = shell0.par_iter().map(|&i| entry(i)).collect();
-    let mut fresh: Vec<u32> = shell0;
+    let mut reach = Reach { centre: roi.bounding_ball().0, radius: -1.0, bounds: Vec::new() };
+    let mut shell_bricks = bricks_of(roi, &shell0);
+    reach.cover(model, &lin, shell_bricks.enclosing_radius(&reach.centre) + test.offset_radius);
+    let mut fresh_bricks = bricks_of(roi, &shell0);
+    let mut shell: Vec<Entry> = entries_of(&shell0, &fresh_bricks, &reach.bounds);
     let mut member_hit: Vec<Option<u32>> = vec![None; n];
+    // hit_stamp[v] == iteration + 1: some member's recorded hit is v in this iteration.
+    let mut hit_stamp: Vec<u32> = vec![0; state.len()];
     let mut margin_voxels = 0usize;
     let mut log = Vec::new();
     let nb = neighbours26();
     let mut iteration = 0usize;
     loop {
         // II-C: overall risk, incrementally.
-        let fresh_sorted = by_distance(&fresh);
-        let needs_rescan = member_hit.iter().any(|h| matches!(h, Some(v) if state[*v as usize] != SHELL));
-        let full_sorted = if needs_rescan { by_distance(&shell.iter().map(|e| e.idx).collect::<Vec<_>>()) } else { Vec::new() };
+        let bounds = &reach.bounds;
+        let scan = |i: usize, bricks: &Bricks| test.first_hit(bricks, &model.affines[i], bounds[i] + slack, lin[i]).map(|h| h.1);
         member_hit.par_iter_mut().enumerate().for_each(|(i, h)| match *h {
             Some(v) if state[v as usize] == SHELL => {}
-            Some(_) => *h = scan(&model.affines[i], bounds[i], &full_sorted),
-            None => *h = scan(&model.affines[i], bounds[i], &fresh_sorted),
+            Some(_) => *h = scan(i, &shell_bricks),
+            None => *h = scan(i, &fresh_bricks),
         });
         let hits = member_hit.iter().filter(|h| h.is_some()).count();
         let risk = hits as f64 / n as f64;
@@ -250,17 +271,20 @@ pub fn grow(roi: &Roi, model: &RiskModel, method: Method, opts: &GrowOptions, pr
             return Err(MarginError::NoConvergence { iterations: iteration, risk, alpha: opts.alpha });
         }
         // II-E: move the riskiest voxels (II-D ranking).
-        let hit_set: std::collections::HashSet<u32> = member_hit.iter().flatten().copied().collect();
+        let stamp = iteration as u32 + 1;
+        for &v in member_hit.iter().flatten() {
+            hit_stamp[v as usize] = stamp;
+        }
+        let is_hit = |v: u32| hit_stamp[v as usize] == stamp;
         let f = opts.f_max * (risk - opts.alpha).max(0.0) / (1.0 - opts.alpha);
         let base = match opts.transfer_base {
             TransferBase::Shell => shell.len(),
-            TransferBase::AtRisk => shell.iter().filter(|e| e.at_risk || hit_set.contains(&e.idx)).count(),
+            TransferBase::AtRisk => shell.iter().filter(|e| e.at_risk || is_hit(e.idx)).count(),
         };
-        // Riskiest first: smallest key; ties broken by index for determinism.
-        shell.sort_unstable_by(|a, b| a.key.total_cmp(&b.key).then(a.idx.cmp(&b.idx)));
+        // `shell` is kept sorted riskiest first: smallest key, ties by index.
         // Progress guarantee: move at least down to the riskiest voxel that some hitting
         // member lands in the tumor, so every iteration covers a voxel that caused a hit.
-        let deepest_needed = shell.iter().position(|e| hit_set.contains(&e.idx)).map_or(1, |p| p + 1);
+        let deepest_needed = shell.iter().position(|e| is_hit(e.idx)).map_or(1, |p| p + 1);
         let mut m = ((f * base as f64).ceil() as usize).max(deepest_needed).clamp(1, shell.len());
         // Exact ties move together (whole distance layers for the uniform margin).
         while m < shell.len() && shell[m].key == shell[m - 1].key {
@@ -272,7 +296,7 @@ pub fn grow(roi: &Roi, model: &RiskModel, method: Method, opts: &GrowOptions, pr
             state[v as usize] = MARGIN;
         }
         margin_voxels += moved.len();
-        fresh.clear();
+        let mut fresh = Vec::new();
         for &v in &moved {
             let [i, j, k] = roi.geometry.unlinear(v as usize);
             for o in &nb {
@@ -288,20 +312,51 @@ pub fn grow(roi: &Roi, model: &RiskModel, method: Method, opts: &GrowOptions, pr
                 }
             }
         }
-        shell.extend(fresh.par_iter().map(|&i| entry(i)).collect::<Vec<_>>());
+        shell_bricks.remove_where(moved.iter().map(|&v| roi.geometry.unlinear(v as usize)), |v| state[v as usize] == MARGIN);
+        for &u in &fresh {
+            shell_bricks.insert(roi.geometry.unlinear(u as usize), u, roi.geometry.world_of(u as usize), roi.dist_mm[u as usize]);
+        }
+        shell_bricks.refresh();
+        reach.cover(model, &lin, shell_bricks.enclosing_radius(&reach.centre) + test.offset_radius);
+        fresh_bricks = bricks_of(roi, &fresh);
+        let added = entries_of(&fresh, &fresh_bricks, &reach.bounds);
+        shell = merge_sorted(std::mem::take(&mut shell), added);
         row.moved = m;
         log.push(row);
         iteration += 1;
     }
 }
 
+fn entry_order(a: &Entry, b: &Entry) -> std::cmp::Ordering {
+    a.key.total_cmp(&b.key).then(a.idx.cmp(&b.idx))
+}
+
+fn sort_entries(v: &mut [Entry]) {
+    v.par_sort_unstable_by(entry_order);
+}
+
+fn merge_sorted(a: Vec<Entry>, b: Vec<Entry>) -> Vec<Entry> {
+    let mut out = Vec::with_capacity(a.len() + b.len());
+    let (mut i, mut j) = (0, 0);
+    while i < a.len() && j < b.len() {
+        if entry_order(&a[i], &b[j]) != std::cmp::Ordering::Greater {
+            out.push(a[i]);
+            i += 1;
+        } else {
+            out.push(b[j]);
+            j += 1;
+        }
+    }
+    out.extend_from_slice(&a[i..]);
+    out.extend_from_slice(&b[j..]);
+    out
+}
+
 /// Overall risk of an existing margin (tumor ∪ margin on the ROI grid) under `model`.
 pub fn risk_of_margin(roi: &Roi, model: &RiskModel, margin: &[u8], corners: bool) -> Result<(usize, usize), MarginError> {
     let solid: Vec<u8> = roi.tumor.iter().zip(margin).map(|(&t, &m)| (t != 0 || m != 0) as u8).collect();
     let shell = shell_of(roi, &solid)?;
-    let (centre, radius) = roi.bounding_ball();
-    let bounds = model.displacement_bounds(&centre, radius);
-    Ok((overall_hits(roi, model, &bounds, &shell, corners), model.len()))
+    Ok((overall_hits(roi, model, &shell, corners), model.len()))
 }
 
 #[cfg(test)]
@@ -426,29 +481,79 @@ mod tests {
         let roi = ball_roi(4.0, 0.4, 5.0);
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
         let nrm = Normal::new(0.0, 1.0).unwrap();
-        let aff: Vec<[f64; 12]> = (0..300)
-            .map(|_| {
-                let rv = Vector3::new(nrm.sample(&mut rng), nrm.sample(&mut rng), nrm.sample(&mut rng)) * 0.02;
+        // Small and large rotations, and a few non-rigid members (the bounds must hold for any
+        // affine).
+        let aff: Vec<[f64; 12]> = (0..400)
+            .map(|k| {
+                let rot = if k % 4 == 0 { 0.1 } else { 0.02 };
+                let rv = Vector3::new(nrm.sample(&mut rng), nrm.sample(&mut rng), nrm.sample(&mut rng)) * rot;
                 let t = Vector3::new(nrm.sample(&mut rng), nrm.sample(&mut rng), nrm.sample(&mut rng));
-                affine12(&crate::math::rigid_about(&Point3::new(3.0, 0.0, 0.0), &rv, &t))
+                let mut a = affine12(&crate::math::rigid_about(&Point3::new(3.0, 0.0, 0.0), &rv, &t));
+                if k % 10 == 0 {
+                    for r in 0..3 {
+                        a[4 * r + r] *= 1.03;
+                    }
+                }
+                a
             })
             .collect();
         let model = RiskModel::new(aff, 0.01);
-        let (c, rad) = roi.bounding_ball();
-        let bounds = model.displacement_bounds(&c, rad);
         let lookup: TumorLookup = roi.tumor_lookup();
+        let lin = linear_deviation_norms(&model.affines);
         for grow_by in [0.0, 0.8, 1.6, 2.4] {
             let solid: Vec<u8> = roi.dist_mm.iter().map(|&d| (d <= grow_by) as u8).collect();
             let shell = shell_of(&roi, &solid).unwrap();
             let pts: Vec<Point3> = shell.iter().map(|&i| roi.geometry.world_of(i as usize)).collect();
             for corners in [false, true] {
-                let fast = overall_hits(&roi, &model, &bounds, &shell, corners);
-                let brute = count_hits_brute_force(&model, &pts, &sample_offsets(corners, roi.spacing_mm), &lookup);
+                let offsets = sample_offsets(corners, roi.spacing_mm);
+                let fast = overall_hits(&roi, &model, &shell, corners);
+                let brute = count_hits_brute_force(&model, &pts, &offsets, &lookup);
                 assert_eq!(fast, brute, "grow_by {grow_by}, corners {corners}");
                 if grow_by == 0.0 {
                     assert!(brute > 100, "{brute}");
                 }
+                // Per member: the bricked search finds exactly the voxels that land inside.
+                let bricks = bricks_of(&roi, &shell);
+                let test = hit_test(&roi, corners, &offsets, &lookup);
+                let (c, _) = roi.bounding_ball();
+                let bounds = displacement_bounds(&model.affines, &lin, &c, bricks.enclosing_radius(&c) + test.offset_radius);
+                for (i, a) in model.affines.iter().enumerate().step_by(7) {
+                    let mut got = test.all_hits(&bricks, a, bounds[i] + test.slack, lin[i]);
+                    got.sort_unstable();
+                    let want: Vec<u32> = shell
+                        .iter()
+                        .zip(&pts)
+                        .filter(|(_, x)| offsets.iter().any(|o| lookup.contains(&crate::margin::risk::apply(a, &(*x + o)))))
+                        .map(|(&v, _)| v)
+                        .collect();
+                    assert_eq!(got, want, "member {i}, grow_by {grow_by}, corners {corners}");
+                    let first = test.first_hit(&bricks, a, bounds[i] + test.slack, lin[i]);
+                    assert_eq!(first.is_some(), !want.is_empty());
+                    assert!(first.is_none_or(|(_, v)| want.contains(&v)));
+                }
             }
+        }
+    }
+
+    #[test]
+    fn grown_margin_risk_equals_brute_force_on_its_final_shell() {
+        let roi = ball_roi(3.0, 0.5, 6.0);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        let nrm = Normal::new(0.0, 1.0).unwrap();
+        let aff: Vec<[f64; 12]> = (0..500)
+            .map(|_| {
+                let rv = Vector3::new(nrm.sample(&mut rng), nrm.sample(&mut rng), nrm.sample(&mut rng)) * 0.03;
+                let t = Vector3::new(nrm.sample(&mut rng) * 1.2, nrm.sample(&mut rng) * 0.4, nrm.sample(&mut rng) * 0.4);
+                affine12(&crate::math::rigid_about(&Point3::new(10.0, 0.0, 0.0), &rv, &t))
+            })
+            .collect();
+        let model = RiskModel::new(aff, 0.01);
+        for method in [Method::Variable, Method::Uniform] {
+            let r = grow(&roi, &model, method, &GrowOptions { alpha: 0.02, ..Default::default() }, None).unwrap();
+            let pts: Vec<Point3> = r.shell.iter().map(|&i| roi.geometry.world_of(i as usize)).collect();
+            let brute = count_hits_brute_force(&model, &pts, &sample_offsets(false, roi.spacing_mm), &roi.tumor_lookup());
+            assert_eq!(r.hits, brute, "{method}");
+            assert!(r.risk <= 0.02 && r.log.len() > 2, "{method}: {} iterations", r.log.len());
         }
     }
 

@@ -1,6 +1,7 @@
 //! The margin (paper II-C … II-E): the region-of-interest grid, distance fields, risk and
 //! the growth loop.
 
+pub mod bricks;
 pub mod edt;
 pub mod grow;
 pub mod risk;

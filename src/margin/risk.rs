@@ -6,7 +6,6 @@
 //!   in closed form from the ensemble's first and second moments, and the Mahalanobis distance
 //!   from its mean position to the tumor; point risk = 1 − F_χ²₃(d²).
 
-use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use statrs::distribution::{ChiSquared, ContinuousCDF};
 
@@ -121,21 +120,6 @@ impl RiskModel {
         let inv = s.try_inverse().unwrap_or_else(|| Matrix3::identity() / self.regularisation_mm2.max(1e-12));
         (mu, s, inv)
     }
-
-    /// Upper bound, per member, of how far any point within `radius` of `center` moves:
-    /// |A x − x| ≤ |R − I|₂ · radius + |A c − c|, with |R − I|₂ = 2 sin(θ/2).
-    pub fn displacement_bounds(&self, center: &Point3, radius: f64) -> Vec<f64> {
-        self.affines
-            .iter()
-            .map(|a| {
-                let tr = a[0] + a[5] + a[10];
-                let cos = ((tr - 1.0) / 2.0).clamp(-1.0, 1.0);
-                let theta = cos.acos();
-                let rot = 2.0 * (theta / 2.0).sin();
-                rot * radius + (apply(a, center) - center).norm()
-            })
-            .collect()
-    }
 }
 
 /// 1 − F_χ²₃(d²): the point risk for a squared Mahalanobis distance.
@@ -184,20 +168,29 @@ pub struct TumorLookup<'a> {
 }
 
 impl TumorLookup<'_> {
+    /// Linear index of the grid voxel nearest to `y`, if `y` is on the grid.
     #[inline]
-    pub fn contains(&self, y: &Point3) -> bool {
+    pub fn index_of(&self, y: &Point3) -> Option<usize> {
+        // Nearest voxel: floor(f + ½). `f64::round` is a libm call on baseline x86-64 and
+        // dominated the overall-risk search; for f ≥ −½ this is the same voxel except at an
+        // exact half-way point, which this rounds up.
         let inv = 1.0 / self.spacing_mm;
-        let fi = ((y.x - self.origin.x) * inv).round();
-        let fj = ((y.y - self.origin.y) * inv).round();
-        let fk = ((y.z - self.origin.z) * inv).round();
-        if fi < 0.0 || fj < 0.0 || fk < 0.0 {
-            return false;
+        let fi = (y.x - self.origin.x) * inv + 0.5;
+        let fj = (y.y - self.origin.y) * inv + 0.5;
+        let fk = (y.z - self.origin.z) * inv + 0.5;
+        if !(fi >= 0.0 && fj >= 0.0 && fk >= 0.0) {
+            return None;
         }
         let (i, j, k) = (fi as usize, fj as usize, fk as usize);
         if i >= self.dims[0] || j >= self.dims[1] || k >= self.dims[2] {
-            return false;
+            return None;
         }
-        self.tumor[i + self.dims[0] * (j + self.dims[1] * k)] != 0
+        Some(i + self.dims[0] * (j + self.dims[1] * k))
+    }
+
+    #[inline]
+    pub fn contains(&self, y: &Point3) -> bool {
+        self.index_of(y).is_some_and(|v| self.tumor[v] != 0)
     }
 }
 
@@ -217,37 +210,6 @@ pub fn sample_offsets(corners: bool, spacing_mm: f64) -> Vec<Vector3> {
         }
     }
     v
-}
-
-/// Does member `a` put any of the shell points (sorted by distance to the tumor ascending,
-/// `(distance_mm, world point)`) inside the tumor? Returns the position (in `shell_sorted`)
-/// of the first point that lands inside. Points farther than `reach` cannot.
-#[inline]
-pub fn member_hits(a: &[f64; 12], shell_sorted: &[(f64, Point3)], reach: f64, offsets: &[Vector3], tumor: &TumorLookup) -> Option<usize> {
-    for (pos, (d, x)) in shell_sorted.iter().enumerate() {
-        if *d > reach {
-            return None;
-        }
-        for o in offsets {
-            if tumor.contains(&apply(a, &(x + o))) {
-                return Some(pos);
-            }
-        }
-    }
-    None
-}
-
-/// Members under which the shell touches the tumor (the fast path: sorted shell, per-member
-/// reach bound, early exit on the first hit). Returns the count and, for each hitting member,
-/// the position in `shell_sorted` of its first hit.
-pub fn count_hits(model: &RiskModel, bounds: &[f64], slack_mm: f64, shell_sorted: &[(f64, Point3)], offsets: &[Vector3], tumor: &TumorLookup) -> (usize, Vec<usize>) {
-    let first: Vec<usize> = model
-        .affines
-        .par_iter()
-        .zip(bounds.par_iter())
-        .filter_map(|(a, b)| member_hits(a, shell_sorted, *b + slack_mm, offsets, tumor))
-        .collect();
-    (first.len(), first)
 }
 
 /// Reference path: every shell point under every member, no bounds.
@@ -309,7 +271,8 @@ mod tests {
     fn displacement_bound_holds() {
         let m = RiskModel::new(random_affines(500, 2), 0.0);
         let c = Point3::new(0.0, 0.0, 0.0);
-        let b = m.displacement_bounds(&c, 50.0);
+        let lin = crate::margin::bricks::linear_deviation_norms(&m.affines);
+        let b = crate::margin::bricks::displacement_bounds(&m.affines, &lin, &c, 50.0);
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
         for _ in 0..200 {
             let dir = Vector3::new(rng.random::<f64>() - 0.5, rng.random::<f64>() - 0.5, rng.random::<f64>() - 0.5).normalize();

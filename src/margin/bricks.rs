@@ -1,0 +1,297 @@
+//! Shell voxels grouped into spatial bricks, for the per-member search of the first shell
+//! voxel that lands inside the tumor.
+//!
+//! For member A (x ↦ Lx + t) and a brick with centre c and radius r, every point x of the
+//! brick moves by at most |A c − c| + ‖L − I‖₂ (r + |o|) (o: the voxel sample offset). A
+//! voxel at distance d from the tumor can land inside only if d ≤ that displacement + the
+//! half diagonal of a tumor voxel. Whole bricks fail this test at the cost of one transform,
+//! so a member's search touches only the few bricks near where it moves the tissue.
+
+//!
+//! The bound only skips voxels that cannot hit, so whether a member hits is exact; which
+//! hitting voxel it reports is the first in brick order (deterministic, thread-independent).
+
+use std::collections::HashMap;
+
+use crate::margin::risk::{apply, TumorLookup};
+use crate::math::{Point3, Vector3};
+
+/// Edge of a brick, mm (rounded to whole voxels, at least 2).
+pub const BRICK_MM: f64 = 3.2;
+
+struct Brick {
+    key: [i64; 3],
+    /// (distance to the tumor, voxel index, cell within the brick), grouped by cell.
+    items: Vec<(f64, u32, u32)>,
+    pos: Vec<Point3>,
+    cells: Vec<Cell>,
+    min_d: f64,
+    centre: Point3,
+    radius: f64,
+    dirty: bool,
+}
+
+/// A range of a brick's items (2×2×2 voxels) with its nearest distance to the tumor.
+#[derive(Clone, Copy)]
+struct Cell {
+    start: u32,
+    end: u32,
+    min_d: f64,
+}
+
+fn ball_of(pos: &[Point3]) -> (Point3, f64) {
+    let Some(first) = pos.first() else { return (Point3::origin(), 0.0) };
+    let (mut lo, mut hi) = (first.coords, first.coords);
+    for p in pos {
+        lo = lo.inf(&p.coords);
+        hi = hi.sup(&p.coords);
+    }
+    let c = Point3::from((lo + hi) / 2.0);
+    (c, pos.iter().map(|p| (p - c).norm()).fold(0.0, f64::max))
+}
+
+/// A mutable set of voxels in bricks. Insertions and removals touch only their bricks.
+pub struct Bricks {
+    voxels_per_brick: usize,
+    slots: Vec<Brick>,
+    by_key: HashMap<[i64; 3], usize>,
+    /// Non-empty bricks by (min distance, key), rebuilt by [`Bricks::refresh`].
+    order: Vec<usize>,
+    len: usize,
+}
+
+/// The ‖L − I‖₂ of every member (spectral norm of its linear part minus identity).
+pub fn linear_deviation_norms(affines: &[[f64; 12]]) -> Vec<f64> {
+    affines
+        .iter()
+        .map(|a| {
+            let m = nalgebra::Matrix3::new(a[0] - 1.0, a[1], a[2], a[4], a[5] - 1.0, a[6], a[8], a[9], a[10] - 1.0);
+            let ev = (m.transpose() * m).symmetric_eigenvalues();
+            ev.max().max(0.0).sqrt() * (1.0 + 1e-12) + 1e-12
+        })
+        .collect()
+}
+
+/// For every member, an upper bound on its displacement |A x − x| over the ball (centre,
+/// radius): |A c − c| + ‖L − I‖₂ · radius.
+pub fn displacement_bounds(affines: &[[f64; 12]], lin: &[f64], centre: &Point3, radius: f64) -> Vec<f64> {
+    affines.iter().zip(lin).map(|(a, l)| (apply(a, centre) - centre).norm() + l * radius).collect()
+}
+
+impl Bricks {
+    pub fn new(spacing_mm: f64) -> Self {
+        let voxels_per_brick = ((BRICK_MM / spacing_mm).round() as usize).max(2);
+        Self { voxels_per_brick, slots: Vec::new(), by_key: HashMap::new(), order: Vec::new(), len: 0 }
+    }
+
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    fn key_of(&self, ijk: [usize; 3]) -> [i64; 3] {
+        let b = self.voxels_per_brick;
+        [(ijk[0] / b) as i64, (ijk[1] / b) as i64, (ijk[2] / b) as i64]
+    }
+
+    /// Add voxel `idx` at grid coordinates `ijk`, world point `p`, distance `d`.
+    pub fn insert(&mut self, ijk: [usize; 3], idx: u32, p: Point3, d: f64) {
+        let key = self.key_of(ijk);
+        let slot = match self.by_key.get(&key) {
+            Some(&s) => s,
+            None => {
+                self.slots.push(Brick { key, items: Vec::new(), pos: Vec::new(), cells: Vec::new(), min_d: f64::INFINITY, centre: p, radius: 0.0, dirty: true });
+                self.by_key.insert(key, self.slots.len() - 1);
+                self.slots.len() - 1
+            }
+        };
+        let bs = self.voxels_per_brick;
+        let cell = ((ijk[0] % bs) / 2 + bs * ((ijk[1] % bs) / 2 + bs * ((ijk[2] % bs) / 2))) as u32;
+        let b = &mut self.slots[slot];
+        b.items.push((d, idx, cell));
+        b.pos.push(p);
+        b.dirty = true;
+        self.len += 1;
+    }
+
+    /// Remove every voxel for which `gone(idx)` holds from the bricks at `ijks`.
+    pub fn remove_where(&mut self, ijks: impl Iterator<Item = [usize; 3]>, gone: impl Fn(u32) -> bool) {
+        let mut slots: Vec<usize> = ijks.filter_map(|c| self.by_key.get(&self.key_of(c)).copied()).collect();
+        slots.sort_unstable();
+        slots.dedup();
+        for s in slots {
+            let b = &mut self.slots[s];
+            let before = b.items.len();
+            let mut keep_pos = Vec::with_capacity(before);
+            let mut keep = Vec::with_capacity(before);
+            for (it, p) in b.items.iter().zip(&b.pos) {
+                if !gone(it.1) {
+                    keep.push(*it);
+                    keep_pos.push(*p);
+                }
+            }
+            self.len -= before - keep.len();
+            b.items = keep;
+            b.pos = keep_pos;
+            b.dirty = true;
+        }
+    }
+
+    /// Re-sort changed bricks, recompute their cells and bounds, and the brick order.
+    pub fn refresh(&mut self) {
+        for b in self.slots.iter_mut().filter(|b| b.dirty) {
+            let mut perm: Vec<usize> = (0..b.items.len()).collect();
+            perm.sort_unstable_by(|&x, &y| {
+                let (p, q) = (b.items[x], b.items[y]);
+                p.2.cmp(&q.2).then(p.0.total_cmp(&q.0)).then(p.1.cmp(&q.1))
+            });
+            b.items = perm.iter().map(|&i| b.items[i]).collect();
+            b.pos = perm.iter().map(|&i| b.pos[i]).collect();
+            b.cells.clear();
+            let mut start = 0usize;
+            while start < b.items.len() {
+                let mut end = start + 1;
+                while end < b.items.len() && b.items[end].2 == b.items[start].2 {
+                    end += 1;
+                }
+                b.cells.push(Cell { start: start as u32, end: end as u32, min_d: b.items[start].0 });
+                start = end;
+            }
+            b.cells.sort_unstable_by(|x, y| x.min_d.total_cmp(&y.min_d).then(x.start.cmp(&y.start)));
+            b.min_d = b.cells.first().map_or(f64::INFINITY, |c| c.min_d);
+            (b.centre, b.radius) = ball_of(&b.pos);
+            b.dirty = false;
+        }
+        let mut order: Vec<usize> = (0..self.slots.len()).filter(|&s| !self.slots[s].items.is_empty()).collect();
+        order.sort_unstable_by(|&x, &y| self.slots[x].min_d.total_cmp(&self.slots[y].min_d).then(self.slots[x].key.cmp(&self.slots[y].key)));
+        self.order = order;
+    }
+
+    /// Radius of a ball around `centre` containing every voxel.
+    pub fn enclosing_radius(&self, centre: &Point3) -> f64 {
+        self.order.iter().map(|&s| (self.slots[s].centre - centre).norm() + self.slots[s].radius).fold(0.0, f64::max)
+    }
+
+    /// All voxel indices (any order).
+    pub fn indices(&self) -> impl Iterator<Item = u32> + '_ {
+        self.order.iter().flat_map(move |&s| self.slots[s].items.iter().map(|it| it.1))
+    }
+}
+
+/// What a member's search needs besides the bricks.
+pub struct HitTest<'a> {
+    /// The tumor mask as bits (8× smaller than the byte mask, so it stays in cache).
+    pub bits: Vec<u64>,
+    pub offsets: &'a [Vector3],
+    /// max |o| over the offsets.
+    pub offset_radius: f64,
+    /// Half diagonal of a tumor voxel (+ the corner offset when sampling corners).
+    pub slack: f64,
+    pub tumor: &'a TumorLookup<'a>,
+}
+
+/// The mask as a bit set (bit v of word v/64).
+pub fn bitset(mask: &[u8]) -> Vec<u64> {
+    let mut bits = vec![0u64; mask.len().div_ceil(64)];
+    for (v, &m) in mask.iter().enumerate() {
+        if m != 0 {
+            bits[v >> 6] |= 1 << (v & 63);
+        }
+    }
+    bits
+}
+
+impl HitTest<'_> {
+    /// Member `a` composed with the tumor grid's world → index map, plus ½ so that the
+    /// nearest voxel is the floor: g(x) = (A x − origin)/spacing + ½.
+    fn grid_map(&self, a: &[f64; 12]) -> [f64; 12] {
+        let inv = 1.0 / self.tumor.spacing_mm;
+        let o = self.tumor.origin;
+        let mut g = [0.0; 12];
+        for r in 0..3 {
+            for c in 0..3 {
+                g[4 * r + c] = a[4 * r + c] * inv;
+            }
+            g[4 * r + 3] = (a[4 * r + 3] - o[r]) * inv + 0.5;
+        }
+        g
+    }
+
+    /// Does a sample of the voxel at `x` land in a tumor voxel under the member whose
+    /// [`HitTest::grid_map`] is `g`? (Same voxel as [`TumorLookup::contains`] of A x but for
+    /// an exact half-way point.)
+    #[inline]
+    fn lands_inside(&self, g: &[f64; 12], x: &Point3) -> bool {
+        let t = self.tumor;
+        self.offsets.iter().any(|o| {
+            let p = x + o;
+            let fi = g[0] * p.x + g[1] * p.y + g[2] * p.z + g[3];
+            let fj = g[4] * p.x + g[5] * p.y + g[6] * p.z + g[7];
+            let fk = g[8] * p.x + g[9] * p.y + g[10] * p.z + g[11];
+            if !(fi >= 0.0 && fj >= 0.0 && fk >= 0.0) {
+                return false;
+            }
+            let (i, j, k) = (fi as usize, fj as usize, fk as usize);
+            if i < t.dims[0] && j < t.dims[1] && k < t.dims[2] {
+                let v = i + t.dims[0] * (j + t.dims[1] * k);
+                self.bits[v >> 6] >> (v & 63) & 1 != 0
+            } else {
+                false
+            }
+        })
+    }
+
+    /// Visit, in order, every voxel that may land inside the tumor under `a` (bricks by
+    /// nearest voxel, cells by nearest voxel, voxels by distance then index) until `visit`
+    /// returns true; returns that voxel. `reach` bounds the member's displacement anywhere
+    /// (+ slack); `lin` is ‖L − I‖₂. [`Bricks::refresh`] must have run since the last change.
+    fn search(&self, bricks: &Bricks, a: &[f64; 12], reach: f64, lin: f64, mut visit: impl FnMut(f64, u32) -> bool) -> Option<(f64, u32)> {
+        let g = self.grid_map(a);
+        for &s in &bricks.order {
+            let b = &bricks.slots[s];
+            if b.min_d > reach {
+                break;
+            }
+            let disp = (apply(a, &b.centre) - b.centre).norm() + lin * (b.radius + self.offset_radius) + self.slack;
+            if b.min_d > disp {
+                continue;
+            }
+            for c in &b.cells {
+                if c.min_d > disp {
+                    break;
+                }
+                for k in c.start as usize..c.end as usize {
+                    let (d, idx, _) = b.items[k];
+                    if d > disp {
+                        break;
+                    }
+                    if self.lands_inside(&g, &b.pos[k]) && visit(d, idx) {
+                        return Some((d, idx));
+                    }
+                }
+            }
+        }
+        None
+    }
+
+    /// Every voxel that lands inside the tumor under member `a` (see [`HitTest::first_hit`]).
+    pub fn all_hits(&self, bricks: &Bricks, a: &[f64; 12], reach: f64, lin: f64) -> Vec<u32> {
+        let mut out = Vec::new();
+        self.search(bricks, a, reach, lin, |_, idx| {
+            out.push(idx);
+            false
+        });
+        out
+    }
+
+    /// The first voxel that lands inside the tumor under member `a`, if any, in the bricks'
+    /// order (bricks by nearest voxel to the tumor, then cells, then voxels by distance and
+    /// index). `reach` bounds the member's displacement anywhere (+ slack); `lin` is
+    /// ‖L − I‖₂. [`Bricks::refresh`] must have run since the last change.
+    pub fn first_hit(&self, bricks: &Bricks, a: &[f64; 12], reach: f64, lin: f64) -> Option<(f64, u32)> {
+        self.search(bricks, a, reach, lin, |_, _| true)
+    }
+}
