@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
 # The one command that runs all tests: installs the Python interop environment (pynrrd,
-# nibabel) into target/pyenv, then runs every Rust test (unit, integration, doc) in release
-# mode (the end-to-end tests run the real pipeline).
+# nibabel, cyclonedds, rosbags, mcap) into target/pyenv and Debian's chromium (report.html
+# screenshot test), then runs every Rust test (unit, integration, doc) in release mode (the
+# end-to-end tests run the real pipeline).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ./scripts/setup-python.sh
+./scripts/setup-chromium.sh
 cargo test --release

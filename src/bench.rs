@@ -71,11 +71,9 @@ pub struct BenchReport {
     pub machine: Machine,
 }
 
-/// Run the benchmark. `real_kidney`: implant a 25 mm tumor into that segmentation's
-/// segment `kidney_segment`; otherwise the procedural phantom.
-pub fn run(config: Config, real_kidney: Option<(&Path, &str)>, write_outputs: bool) -> Result<BenchReport> {
-    config.validate()?;
-    let t0 = Instant::now();
+/// The benchmark case: the phantom (or a real kidney with an implanted 25 mm tumor) and a
+/// simulated 553-point swab, seed 1.
+fn bench_plan(config: Config, real_kidney: Option<(&Path, &str)>) -> Result<(Plan, String)> {
     let smoothing = config.surface.smoothing_iterations;
     let placement = TumorPlacement::default();
     let (case, name) = match real_kidney {
@@ -90,8 +88,130 @@ pub fn run(config: Config, real_kidney: Option<(&Path, &str)>, write_outputs: bo
         }
     };
     let swab = simulate_swab(&case.surface, &SwabOptions::default(), 1)?;
+    Ok((Plan { case, swab_robot: swab.points_robot, guess: swab.initial_guess, config, truth: Some(swab.robot_from_image.inverse()) }, name))
+}
+
+/// What [`export_peers`] wrote, and our own rates on exactly those members.
+#[derive(Debug, Serialize)]
+pub struct PeerExport {
+    pub case: String,
+    pub members: usize,
+    pub swab_points: usize,
+    pub target_points: usize,
+    pub tumor_centre: [f64; 3],
+    pub icp: crate::registration::icp::IcpOptions,
+    pub ours_exact_registrations_per_s: f64,
+    pub ours_exact_mean_iterations: f64,
+    pub ours_grid_registrations_per_s: f64,
+    pub ours_grid_mean_iterations: f64,
+    pub ours_grid_mm: f64,
+    pub threads: usize,
+    /// Files (little-endian f64, row-major) and their shapes.
+    pub files: Vec<(String, Vec<usize>)>,
+}
+
+fn write_f64(dir: &Path, name: &str, values: &[f64]) -> Result<()> {
+    let mut bytes = Vec::with_capacity(values.len() * 8);
+    for v in values {
+        bytes.extend_from_slice(&v.to_le_bytes());
+    }
+    let path = dir.join(name);
+    std::fs::write(&path, bytes).map_err(|e| crate::error::OutputError::io(path, e))?;
+    Ok(())
+}
+
+fn iso16(t: &crate::math::Iso3) -> [f64; 16] {
+    let m = t.to_homogeneous();
+    let mut out = [0.0; 16];
+    for r in 0..4 {
+        for c in 0..4 {
+            out[4 * r + c] = m[(r, c)];
+        }
+    }
+    out
+}
+
+/// Export the ensemble problem of the benchmark for other ICP libraries (bench/peers/): the
+/// target surface vertices with normals, and for each of the first `members` members its
+/// starting swab (noise and perturbation applied, in the image frame) and P_i, plus our error
+/// transforms E_i from the exact point-to-plane search and from the `grid_mm` grid, timed
+/// on exactly these members.
+pub fn export_peers(config: Config, real_kidney: Option<(&Path, &str)>, dir: &Path, members: usize, grid_mm: f64) -> Result<PeerExport> {
+    use crate::registration::{ensemble, grid::GridTarget, target::MeshTarget};
+    config.validate()?;
+    let (plan, name) = bench_plan(config, real_kidney)?;
+    std::fs::create_dir_all(dir).map_err(|e| crate::error::OutputError::io(dir.to_path_buf(), e))?;
+    let (target, _) = plan.target()?;
+    let nominal = plan.register(target.as_ref())?;
+    let swab_image: Vec<crate::math::Point3> = plan.swab_robot.iter().map(|p| nominal.image_from_robot * p).collect();
+    let centre = crate::registration::centroid(&swab_image);
+    let mut eopts = plan.config.ensemble.clone();
+    eopts.n_registrations = members;
+    let seed = plan.config.seed;
+    let mut sources = Vec::with_capacity(members * swab_image.len() * 3);
+    let mut perturb = Vec::with_capacity(members * 16);
+    for i in 0..members {
+        let (pts, p, _) = ensemble::member_start(i, &swab_image, &centre, &eopts, seed)?;
+        sources.extend(pts.iter().flat_map(|q| [q.x, q.y, q.z]));
+        perturb.extend(iso16(&p));
+    }
+    let surface = &plan.case.surface;
+    let normals = surface.vertex_normals();
+    let target_xyzn: Vec<f64> = surface.vertices.iter().zip(&normals).flat_map(|(p, n)| [p.x, p.y, p.z, n.x, n.y, n.z]).collect();
+    let mut icp_p2plane = plan.config.registration.icp;
+    icp_p2plane.metric = crate::registration::icp::IcpMetric::PointToPlane;
+    let mesh = MeshTarget::new(surface)?;
+    let time = |t: &dyn crate::registration::target::Target| -> Result<(f64, f64, Vec<f64>)> {
+        let t0 = Instant::now();
+        let e = ensemble::run(&swab_image, t, &eopts, &icp_p2plane, nominal.fit.rmse_mm, seed, true, None)?;
+        let rate = members as f64 / t0.elapsed().as_secs_f64().max(1e-9);
+        let iters = e.members.iter().map(|m| m.iterations).sum::<usize>() as f64 / members.max(1) as f64;
+        Ok((rate, iters, e.members.iter().flat_map(|m| iso16(&m.error)).collect()))
+    };
+    let (exact_rate, exact_it, exact_e) = time(&mesh)?;
+    let grid = GridTarget::around(surface, &swab_image, plan.ensemble_reach_mm(&swab_image), grid_mm)?;
+    let (grid_rate, grid_it, grid_e) = time(&grid)?;
+    let s = swab_image.len();
+    let files = vec![
+        ("target_xyz_normal.f64".to_string(), vec![surface.vertices.len(), 6]),
+        ("sources.f64".to_string(), vec![members, s, 3]),
+        ("perturbation.f64".to_string(), vec![members, 4, 4]),
+        ("ours_exact_error.f64".to_string(), vec![members, 4, 4]),
+        ("ours_grid_error.f64".to_string(), vec![members, 4, 4]),
+    ];
+    write_f64(dir, &files[0].0, &target_xyzn)?;
+    write_f64(dir, &files[1].0, &sources)?;
+    write_f64(dir, &files[2].0, &perturb)?;
+    write_f64(dir, &files[3].0, &exact_e)?;
+    write_f64(dir, &files[4].0, &grid_e)?;
+    let tc = plan.case.tumor_centre();
+    let export = PeerExport {
+        case: name,
+        members,
+        swab_points: s,
+        target_points: surface.vertices.len(),
+        tumor_centre: [tc.x, tc.y, tc.z],
+        icp: icp_p2plane,
+        ours_exact_registrations_per_s: exact_rate,
+        ours_exact_mean_iterations: exact_it,
+        ours_grid_registrations_per_s: grid_rate,
+        ours_grid_mean_iterations: grid_it,
+        ours_grid_mm: grid_mm,
+        threads: rayon::current_num_threads(),
+        files,
+    };
+    let path = dir.join("manifest.json");
+    std::fs::write(&path, serde_json::to_string_pretty(&export).map_err(|e| crate::error::OutputError::io(path.clone(), std::io::Error::other(e)))?).map_err(|e| crate::error::OutputError::io(path, e))?;
+    Ok(export)
+}
+
+/// Run the benchmark. `real_kidney`: implant a 25 mm tumor into that segmentation's
+/// segment `kidney_segment`; otherwise the procedural phantom.
+pub fn run(config: Config, real_kidney: Option<(&Path, &str)>, write_outputs: bool) -> Result<BenchReport> {
+    config.validate()?;
+    let t0 = Instant::now();
+    let (plan, name) = bench_plan(config.clone(), real_kidney)?;
     let load_s = t0.elapsed().as_secs_f64();
-    let plan = Plan { case, swab_robot: swab.points_robot, guess: swab.initial_guess, config: config.clone(), truth: Some(swab.robot_from_image.inverse()) };
     let result = plan.run(&())?;
     let t_out = Instant::now();
     if write_outputs {

@@ -21,6 +21,7 @@ pub mod pipeline;
 pub mod registration;
 pub mod report;
 pub mod swab;
+pub mod validate;
 pub mod ros;
 pub mod volume;
 

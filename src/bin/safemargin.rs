@@ -111,6 +111,13 @@ enum Command {
         /// Also time writing every output.
         #[arg(long)]
         outputs: bool,
+        /// Instead of the benchmark, export the ensemble problem for other ICP libraries
+        /// (bench/peers/run.sh) into this directory, with our rates on those members.
+        #[arg(long)]
+        export_peers: Option<PathBuf>,
+        /// Members exported with --export-peers.
+        #[arg(long, default_value_t = 1000)]
+        peer_members: usize,
         #[command(flatten)]
         common: Common,
     },
@@ -118,6 +125,38 @@ enum Command {
     Bag {
         #[command(subcommand)]
         command: BagCommand,
+    },
+    /// Does the margin keep its promise? Simulated surgeries with ground truth on the
+    /// built-in phantom: calibration (requested α vs achieved positive-margin rate), the
+    /// ensemble's error model against the true error, and out-of-sample risk.
+    Validate {
+        /// Output directory (calibration.csv, calibration.png, surgeries.csv,
+        /// registrations.csv, validate.json).
+        #[arg(long, default_value = "safemargin-validate")]
+        out: PathBuf,
+        /// Reduced run: 40 surgeries, Nr 300, α ∈ {0.1, 0.05, 0.01}.
+        #[arg(long)]
+        quick: bool,
+        /// Simulated surgeries M (default 200, quick 40).
+        #[arg(long)]
+        surgeries: Option<usize>,
+        /// Nr per surgery (default 1000, quick 300).
+        #[arg(long)]
+        registrations: Option<usize>,
+        /// Comma-separated risk tolerances (default 0.1,0.05,0.01,0.001).
+        #[arg(long, value_delimiter = ',')]
+        alphas: Option<Vec<f64>>,
+        /// Fresh ensembles for the out-of-sample check (default 10, quick 3).
+        #[arg(long)]
+        out_of_sample: Option<usize>,
+        /// Swab points per surgery.
+        #[arg(long)]
+        swab_points: Option<usize>,
+        /// Fraction of the exposed surface the swab covers.
+        #[arg(long)]
+        coverage: Option<f64>,
+        #[command(flatten)]
+        common: Common,
     },
     /// Risk of an existing margin under another ensemble.
     Check {
@@ -447,9 +486,15 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
             Ok(())
         }
-        Command::Bench { real, real_segment, outputs, common } => {
+        Command::Bench { real, real_segment, outputs, export_peers, peer_members, common } => {
             init_logging(true);
             let config = common.config()?;
+            if let Some(dir) = export_peers {
+                let grid_mm = config.registration.ensemble_grid_mm.unwrap_or(1.0);
+                let r = safemargin::bench::export_peers(config, real.as_deref().map(|p| (p, real_segment.as_str())), &dir, peer_members, grid_mm)?;
+                println!("{}", serde_json::to_string_pretty(&r)?);
+                return Ok(());
+            }
             let r = safemargin::bench::run(config, real.as_deref().map(|p| (p, real_segment.as_str())), outputs)?;
             if common.json {
                 println!("{}", serde_json::to_string_pretty(&r)?);
@@ -504,6 +549,42 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                         break;
                     }
                 },
+            }
+            Ok(())
+        }
+        Command::Validate { out, quick, surgeries, registrations, alphas, out_of_sample, swab_points, coverage, common } => {
+            init_logging(common.json || common.quiet);
+            let config = common.config()?;
+            let mut o = if quick { safemargin::validate::ValidateOptions::quick() } else { safemargin::validate::ValidateOptions::full() };
+            o.surgeries = surgeries.unwrap_or(o.surgeries);
+            o.n_registrations = registrations.unwrap_or(o.n_registrations);
+            o.alphas = alphas.unwrap_or(o.alphas);
+            o.out_of_sample = out_of_sample.unwrap_or(o.out_of_sample);
+            o.swab.n_points = swab_points.unwrap_or(o.swab.n_points);
+            o.swab.coverage = coverage.unwrap_or(o.swab.coverage);
+            let bar = if common.quiet || common.json { indicatif::ProgressBar::hidden() } else { indicatif::ProgressBar::new(o.surgeries as u64) };
+            let r = safemargin::validate::run(&config, &o, &|done, _| bar.set_position(done as u64))?;
+            bar.finish_and_clear();
+            safemargin::validate::write(&out, &r)?;
+            if common.json {
+                let mut v = serde_json::to_value(&r)?;
+                if let Some(m) = v.as_object_mut() {
+                    m.remove("outcomes");
+                    m.remove("registrations");
+                }
+                println!("{}", serde_json::to_string_pretty(&v)?);
+            } else {
+                println!("{} simulated surgeries on the built-in phantom, Nr {} per surgery, {} ICP, {:.0} s", o.surgeries, o.n_registrations, r.metric, r.seconds);
+                println!("ensemble vs truth at the tumor centre: true error {:.2} mm mean, ensemble RMS {:.2} mm; truth d² mean {:.2} (3 if calibrated) → the true error is {:.2}× what the ensemble states",
+                    r.mean_true_error_at_tumor_mm, r.mean_ensemble_rms_at_tumor_mm, r.mean_truth_d2_at_tumor, r.error_ratio);
+                println!("{:9} {:>7} {:>10} {:>8} {:>17} {:>9}  promise", "method", "α", "positives", "rate", "95 % CI", "cm³");
+                for c in &r.calibration {
+                    println!("{:9} {:>7} {:>4} / {:<4} {:>8.4} [{:.4}, {:.4}] {:>9.2}  {}", c.method.to_string(), c.alpha, c.positives, c.surgeries, c.rate, c.ci_low, c.ci_high, c.mean_volume_cm3, if c.consistent { "kept" } else { "REFUTED" });
+                }
+                for x in &r.out_of_sample {
+                    println!("out of sample ({} fresh ensembles): {} α {} → mean risk {:.4}, max {:.4}, {} exceed α", x.ensembles, x.method, x.alpha, x.mean_risk, x.max_risk, x.exceeding);
+                }
+                println!("wrote {}", out.display());
             }
             Ok(())
         }

@@ -77,16 +77,9 @@ pub fn mix_seed(master: u64, index: u64) -> u64 {
     z ^ (z >> 31)
 }
 
-fn run_member(
-    i: usize,
-    swab_image: &[Point3],
-    center: &Point3,
-    target: &dyn Target,
-    opts: &EnsembleOptions,
-    icp_opts: &IcpOptions,
-    seed: u64,
-    expected_rmse: f64,
-) -> Result<Member, RegistrationError> {
+/// Member i's starting swab: the swab with fresh noise (and bootstrap resampling), moved by
+/// its perturbation P_i about `center`. Returns the points, P_i and P_i's parameters.
+pub fn member_start(i: usize, swab_image: &[Point3], center: &Point3, opts: &EnsembleOptions, seed: u64) -> Result<(Vec<Point3>, Iso3, [f64; 6]), RegistrationError> {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(mix_seed(seed, i as u64));
     let noise = Normal::new(0.0, opts.noise_sd_mm.max(0.0)).map_err(|_| RegistrationError::Diverged)?;
     let n = swab_image.len();
@@ -104,6 +97,21 @@ fn run_member(
     let rv = Vector3::new(params[0], params[1], params[2]).map(f64::to_radians);
     let p = rigid_about(center, &rv, &Vector3::new(params[3], params[4], params[5]));
     let perturbed: Vec<Point3> = pts.iter().map(|q| p * q).collect();
+    Ok((perturbed, p, params))
+}
+
+#[allow(clippy::too_many_arguments)]
+fn run_member(
+    i: usize,
+    swab_image: &[Point3],
+    center: &Point3,
+    target: &dyn Target,
+    opts: &EnsembleOptions,
+    icp_opts: &IcpOptions,
+    seed: u64,
+    expected_rmse: f64,
+) -> Result<Member, RegistrationError> {
+    let (perturbed, p, params) = member_start(i, swab_image, center, opts, seed)?;
     let g = icp(&perturbed, target, &Iso3::identity(), icp_opts)?;
     let error = g.transform * p;
     Ok(Member {

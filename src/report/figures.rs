@@ -147,3 +147,113 @@ pub fn risk_png(path: &Path, margins: &[GrowResult], alpha: f64) -> Result<(), O
     }
     root.present().map_err(|e| perr(path, e))
 }
+
+/// Calibration: requested α against the achieved positive-margin rate over simulated
+/// surgeries, with Clopper–Pearson 95 % intervals, per method, on log–log axes (a rate of
+/// zero is drawn at the axis floor with its upper bound).
+pub fn calibration_png(path: &Path, rows: &[crate::validate::CalibrationRow]) -> Result<(), OutputError> {
+    let text = fonts_available();
+    let root = BitMapBackend::new(path, (700, 600)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| perr(path, e))?;
+    let amin = rows.iter().map(|r| r.alpha).fold(1.0, f64::min);
+    let lo = (amin / 5.0).max(1e-4);
+    let hi = 1.0;
+    let mut chart = ChartBuilder::on(&root);
+    chart.margin(15);
+    if text {
+        chart.caption("calibration: requested α vs positive-margin rate (truth)", ("sans-serif", 18)).x_label_area_size(45).y_label_area_size(65);
+    }
+    let mut chart = chart.build_cartesian_2d((lo..hi).log_scale(), (lo..hi).log_scale()).map_err(|e| perr(path, e))?;
+    if text {
+        chart.configure_mesh().x_desc("requested risk tolerance α").y_desc("achieved positive-margin rate").draw().map_err(|e| perr(path, e))?;
+    }
+    let d = chart.draw_series(LineSeries::new(vec![(lo, lo), (hi, hi)], BLACK.mix(0.5).stroke_width(1))).map_err(|e| perr(path, e))?;
+    if text {
+        d.label("rate = α").legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLACK.mix(0.5)));
+    }
+    for (method, colour, shift) in [(Method::Variable, RGBColor(30, 160, 60), 0.94), (Method::Uniform, RGBColor(40, 90, 230), 1.06)] {
+        let pts: Vec<&crate::validate::CalibrationRow> = rows.iter().filter(|r| r.method == method).collect();
+        if pts.is_empty() {
+            continue;
+        }
+        for r in &pts {
+            let x = r.alpha * shift;
+            let (y0, y1) = (r.ci_low.max(lo), r.ci_high.clamp(lo, hi));
+            chart.draw_series(std::iter::once(PathElement::new(vec![(x, y0), (x, y1)], colour.stroke_width(2)))).map_err(|e| perr(path, e))?;
+        }
+        let s = chart
+            .draw_series(pts.iter().map(|r| Circle::new((r.alpha * shift, r.rate.max(lo)), 5, colour.filled())))
+            .map_err(|e| perr(path, e))?;
+        if text {
+            s.label(format!("{method} margin (95 % CI)")).legend(move |(x, y)| Circle::new((x + 10, y), 5, colour.filled()));
+        }
+    }
+    if text {
+        chart.configure_series_labels().position(SeriesLabelPosition::UpperLeft).background_style(WHITE.mix(0.9)).border_style(BLACK).draw().map_err(|e| perr(path, e))?;
+    }
+    root.present().map_err(|e| perr(path, e))
+}
+
+/// Thickness map of each margin surface: every vertex at its direction from the tumor centre
+/// (longitude, latitude; LPS, latitude towards superior), coloured by local thickness.
+pub fn thickness_png(path: &Path, surfaces: &[(Method, &crate::report::MarginSurface)], centre: &Point3) -> Result<(), OutputError> {
+    let text = fonts_available();
+    let n = surfaces.len().max(1) as u32;
+    let (w, ph) = (900u32, 470u32);
+    let root = BitMapBackend::new(path, (w, ph * n + 50)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| perr(path, e))?;
+    let tmax = surfaces.iter().flat_map(|(_, s)| s.thickness_mm.iter().copied()).filter(|t| t.is_finite()).fold(0.0, f64::max).max(0.1);
+    let colour = |t: f64| {
+        // Dark blue (thin) → yellow (thick).
+        let u = (t / tmax).clamp(0.0, 1.0);
+        RGBColor((30.0 + 225.0 * u) as u8, (30.0 + 190.0 * u.sqrt()) as u8, (140.0 * (1.0 - u)) as u8)
+    };
+    let (top, bar) = root.split_vertically(ph * n);
+    let panels = top.split_evenly((n as usize, 1));
+    for ((method, surf), area) in surfaces.iter().zip(panels) {
+        let mut chart = ChartBuilder::on(&area);
+        chart.margin(10);
+        if text {
+            chart.caption(format!("{method} margin: thickness by direction from the tumor centre (max {tmax:.1} mm)"), ("sans-serif", 17)).x_label_area_size(35).y_label_area_size(45);
+        }
+        let mut chart = chart.build_cartesian_2d(-180f64..180f64, -90f64..90f64).map_err(|e| perr(path, e))?;
+        if text {
+            chart.configure_mesh().disable_mesh().x_desc("longitude (deg, from L towards P)").y_desc("latitude (deg, S up)").draw().map_err(|e| perr(path, e))?;
+        }
+        // Mean thickness per 2° × 2° cell of direction; cells without a vertex stay white.
+        const B: usize = 2;
+        let (nx, ny) = (360 / B, 180 / B);
+        let mut sum = vec![0.0f64; nx * ny];
+        let mut cnt = vec![0u32; nx * ny];
+        for (v, &t) in surf.mesh.vertices.iter().zip(&surf.thickness_mm) {
+            if !t.is_finite() {
+                continue;
+            }
+            let d: Vector3 = v - centre;
+            let r = d.norm().max(1e-9);
+            let lon = d.y.atan2(d.x).to_degrees();
+            let lat = (d.z / r).clamp(-1.0, 1.0).asin().to_degrees();
+            let i = (((lon + 180.0) / B as f64) as usize).min(nx - 1);
+            let j = (((lat + 90.0) / B as f64) as usize).min(ny - 1);
+            sum[i + nx * j] += t;
+            cnt[i + nx * j] += 1;
+        }
+        let cells = (0..nx * ny).filter(|&c| cnt[c] > 0).map(|c| {
+            let (i, j) = ((c % nx) as f64, (c / nx) as f64);
+            let (x0, y0) = (i * B as f64 - 180.0, j * B as f64 - 90.0);
+            Rectangle::new([(x0, y0), (x0 + B as f64, y0 + B as f64)], colour(sum[c] / cnt[c] as f64).filled())
+        });
+        chart.draw_series(cells).map_err(|e| perr(path, e))?;
+    }
+    // Colour bar.
+    let bw = w - 200;
+    for i in 0..bw {
+        let t = tmax * i as f64 / bw as f64;
+        bar.draw(&Rectangle::new([(100 + i as i32, 10), (101 + i as i32, 30)], colour(t).filled())).map_err(|e| perr(path, e))?;
+    }
+    if text {
+        bar.draw(&Text::new("0 mm", (55, 12), ("sans-serif", 14))).map_err(|e| perr(path, e))?;
+        bar.draw(&Text::new(format!("{tmax:.1} mm"), (105 + bw as i32, 12), ("sans-serif", 14))).map_err(|e| perr(path, e))?;
+    }
+    root.present().map_err(|e| perr(path, e))
+}

@@ -2,6 +2,7 @@
 //! atomically), `report.json`, CSVs, labelmaps, meshes and figures.
 
 pub mod figures;
+pub mod html;
 pub mod outdir;
 
 use std::path::Path;
@@ -310,6 +311,7 @@ pub fn write_run(dir: &OutputDir, case: &Case, plan: &PlanResult, config: &Confi
     mesh_io::write_stl(&dir.path("tumor.stl"), &tumor_mesh)?;
     files.push("tumor.stl".into());
     let mut all_metrics = Vec::new();
+    let mut kept_surfaces = Vec::new();
     for (r, (surf, m)) in plan.margins.iter().zip(surfaces) {
         let (stl, ply) = match r.method {
             Method::Variable => ("margin.stl", "margin.ply"),
@@ -320,6 +322,7 @@ pub fn write_run(dir: &OutputDir, case: &Case, plan: &PlanResult, config: &Confi
         files.push(stl.into());
         files.push(ply.into());
         all_metrics.push(m);
+        kept_surfaces.push((r.method, surf));
     }
     plan.ensemble.write_csv(&dir.path("ensemble.csv"))?;
     files.push("ensemble.csv".into());
@@ -334,7 +337,11 @@ pub fn write_run(dir: &OutputDir, case: &Case, plan: &PlanResult, config: &Confi
     files.push("slices.png".into());
     figures::risk_png(&dir.path("risk.png"), &plan.margins, config.margin.alpha)?;
     files.push("risk.png".into());
+    let refs: Vec<(Method, &MarginSurface)> = kept_surfaces.iter().map(|(m, s)| (*m, s)).collect();
+    figures::thickness_png(&dir.path("thickness.png"), &refs, &centre)?;
+    files.push("thickness.png".into());
     files.push("report.json".into());
+    files.push("report.html".into());
     let report = Report {
         tool: "safemargin",
         version: env!("CARGO_PKG_VERSION"),
@@ -357,5 +364,24 @@ pub fn write_run(dir: &OutputDir, case: &Case, plan: &PlanResult, config: &Confi
     };
     let json = serde_json::to_string_pretty(&report).map_err(|e| OutputError::Other { path: dir.path("report.json"), msg: e.to_string() })?;
     std::fs::write(dir.path("report.json"), json).map_err(|e| OutputError::io(dir.path("report.json"), e))?;
+    let (slices, risk, thickness) = (dir.path("slices.png"), dir.path("risk.png"), dir.path("thickness.png"));
+    html::write(
+        &dir.path("report.html"),
+        &html::PageInputs {
+            command,
+            case: &case.source,
+            config,
+            plan,
+            metrics: &all_metrics,
+            notes: &report.notes,
+            tumor_volume_cm3: report.grid.tumor_volume_cm3,
+            figures: vec![
+                (&slices, "Axial, coronal and sagittal slices through the tumor: kidney grey, tumor red, variable margin green, uniform margin blue."),
+                (&risk, "Overall positive-margin risk against the growth iteration, with the tolerance α."),
+                (&thickness, "Thickness of each margin around the tumor, by direction from the tumor centre."),
+            ],
+            calibration: None,
+        },
+    )?;
     Ok((all_metrics, files))
 }

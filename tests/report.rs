@@ -1,0 +1,173 @@
+//! The planning report in a real browser, the calibration run, and reproducibility across
+//! thread counts.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use serde_json::Value;
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_safemargin"))
+}
+
+fn ok(cmd: &mut Command) -> String {
+    let o = cmd.output().expect("spawn");
+    assert!(o.status.success(), "{cmd:?} failed:\nstdout: {}\nstderr: {}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+fn demo(out: &Path, threads: usize) {
+    ok(bin().env("RAYON_NUM_THREADS", threads.to_string()).args(["demo", "--nr", "300", "--quiet", "--overwrite", "--out"]).arg(out));
+}
+
+fn chromium() -> PathBuf {
+    let p = PathBuf::from("/usr/bin/chromium");
+    assert!(p.exists(), "Debian's chromium is not installed: scripts/test.sh installs it (scripts/setup-chromium.sh)");
+    p
+}
+
+/// Pixels that are clearly coloured (not white, grey or black): figure content.
+fn coloured_pixels(png_path: &Path) -> usize {
+    let dec = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(png_path).unwrap()));
+    let mut reader = dec.read_info().unwrap();
+    let mut buf = vec![0; reader.output_buffer_size()];
+    let info = reader.next_frame(&mut buf).unwrap();
+    let ch = info.color_type.samples();
+    assert!(ch >= 3, "screenshot colour type {:?}", info.color_type);
+    buf[..info.buffer_size()]
+        .chunks(ch)
+        .filter(|p| {
+            let (mx, mn) = (p[0].max(p[1]).max(p[2]) as i32, p[0].min(p[1]).min(p[2]) as i32);
+            mx - mn > 60
+        })
+        .count()
+}
+
+#[test]
+fn report_html_is_self_contained_and_renders_its_figures_offline_in_chromium() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("demo");
+    demo(&out, 2);
+    let html = std::fs::read_to_string(out.join("report.html")).unwrap();
+    for section in ["Registration quality", "Table II", "margin volume (cm³)", "final positive-margin probability", "Mahalanobis", "kidney tissue in margin", "thickness", "Parameters", "starting offset"] {
+        assert!(html.contains(section), "report.html lacks '{section}'");
+    }
+    // Nothing from the network: every src is an inlined data URI, no links to resources.
+    assert_eq!(html.matches("src=\"").count(), 3, "three inlined figures");
+    assert_eq!(html.matches("src=\"data:image/png;base64,").count(), 3);
+    assert!(!html.contains("http://") && !html.contains("https://"), "external reference in report.html");
+    assert!(!html.contains("<script"), "no scripts");
+
+    // Render it with no network at all (a private network namespace without interfaces).
+    let shot = dir.path().join("shot.png");
+    let profile = dir.path().join("profile");
+    let st = Command::new("unshare")
+        .arg("-n")
+        .arg(chromium())
+        .args(["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking", "--disable-component-update", "--disable-sync", "--hide-scrollbars", "--window-size=1300,5200"])
+        .arg(format!("--user-data-dir={}", profile.display()))
+        .arg(format!("--screenshot={}", shot.display()))
+        .arg(format!("file://{}", out.join("report.html").display()))
+        .output()
+        .expect("run chromium");
+    assert!(st.status.success() && shot.exists(), "chromium failed: {}", String::from_utf8_lossy(&st.stderr));
+    let rendered = coloured_pixels(&shot);
+    // The three figures hold this many coloured pixels on their own; a page whose images
+    // failed to load shows almost none (text and tables are black and grey).
+    let in_figures: usize = ["slices.png", "risk.png", "thickness.png"].iter().map(|f| coloured_pixels(&out.join(f))).sum();
+    eprintln!("coloured pixels: screenshot {rendered}, figures {in_figures}");
+    assert!(in_figures > 50_000, "{in_figures}");
+    assert!(rendered as f64 > 0.5 * in_figures as f64, "screenshot has {rendered} coloured pixels, the figures {in_figures}");
+
+    // The same page with its figures removed renders (nearly) no coloured pixels: the check
+    // above measures the figures.
+    let stripped = dir.path().join("stripped.html");
+    let mut s = html.clone();
+    while let Some(a) = s.find("data:image/png;base64,") {
+        let b = a + s[a..].find('"').unwrap();
+        s.replace_range(a..b, "missing.png");
+    }
+    std::fs::write(&stripped, s).unwrap();
+    let shot2 = dir.path().join("shot2.png");
+    let st = Command::new("unshare")
+        .arg("-n")
+        .arg(chromium())
+        .args(["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", "--disable-background-networking", "--disable-component-update", "--disable-sync", "--window-size=1300,5200"])
+        .arg(format!("--user-data-dir={}", dir.path().join("profile2").display()))
+        .arg(format!("--screenshot={}", shot2.display()))
+        .arg(format!("file://{}", stripped.display()))
+        .output()
+        .unwrap();
+    assert!(st.status.success());
+    let bare = coloured_pixels(&shot2);
+    assert!(bare * 20 < rendered, "without figures {bare}, with {rendered}");
+}
+
+#[test]
+fn validate_keeps_the_promise_for_the_default_configuration() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("val");
+    let j: Value = serde_json::from_str(&ok(bin().args(["validate", "--quick", "--surgeries", "24", "--registrations", "200", "--alphas", "0.1,0.05", "--out-of-sample", "2", "--json", "--out"]).arg(&out))).unwrap();
+    let cal = j["calibration"].as_array().unwrap();
+    assert_eq!(cal.len(), 4, "2 methods × 2 α");
+    for c in cal {
+        let (alpha, lo, hi, rate) = (c["alpha"].as_f64().unwrap(), c["ci_low"].as_f64().unwrap(), c["ci_high"].as_f64().unwrap(), c["rate"].as_f64().unwrap());
+        assert_eq!(c["surgeries"].as_u64(), Some(24));
+        assert!(lo <= rate && rate <= hi);
+        // The promise: the achieved positive-margin rate is not significantly above α.
+        assert!(lo <= alpha, "{}: α {alpha}, rate {rate} with 95 % CI [{lo}, {hi}]", c["method"]);
+    }
+    // The ensemble's error model against the truth: a finite, positive ratio.
+    let ratio = j["error_ratio"].as_f64().unwrap();
+    assert!(ratio > 0.0 && ratio.is_finite());
+    let csv = std::fs::read_to_string(out.join("calibration.csv")).unwrap();
+    assert!(csv.starts_with("method,alpha,surgeries,positives,rate,ci_low,ci_high,mean_volume_cm3,consistent\n"));
+    assert_eq!(csv.lines().count(), 5);
+    assert_eq!(std::fs::read_to_string(out.join("surgeries.csv")).unwrap().lines().count(), 1 + 24 * 4);
+    assert!(std::fs::metadata(out.join("calibration.png")).unwrap().len() > 10_000);
+    assert_eq!(j["out_of_sample"].as_array().unwrap().len(), 4);
+}
+
+fn without_timings(v: &mut Value) {
+    match v {
+        Value::Object(m) => {
+            // Timings vary, and the command line names the output directory.
+            m.retain(|k, _| !k.ends_with("seconds") && !k.ends_with("_s") && k != "timings" && k != "command");
+            m.values_mut().for_each(without_timings);
+        }
+        Value::Array(a) => a.iter_mut().for_each(without_timings),
+        _ => {}
+    }
+}
+
+#[test]
+fn outputs_are_byte_identical_across_runs_and_thread_counts() {
+    let dir = tempfile::tempdir().unwrap();
+    let runs: Vec<PathBuf> = [(1, "a"), (2, "b"), (2, "c")]
+        .iter()
+        .map(|(t, n)| {
+            let out = dir.path().join(n);
+            demo(&out, *t);
+            out
+        })
+        .collect();
+    let mut names: Vec<String> = std::fs::read_dir(&runs[0]).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    names.sort();
+    for want in ["margin.seg.nrrd", "margin.nii.gz", "margin.stl", "margin.ply", "tumor.stl", "ensemble.csv", "iterations.csv", "slices.png", "thickness.png"] {
+        assert!(names.iter().any(|n| n == want), "{want} missing");
+    }
+    for name in &names {
+        let a = std::fs::read(runs[0].join(name)).unwrap();
+        for other in &runs[1..] {
+            let b = std::fs::read(other.join(name)).unwrap();
+            if name == "report.json" {
+                let (mut x, mut y): (Value, Value) = (serde_json::from_slice(&a).unwrap(), serde_json::from_slice(&b).unwrap());
+                without_timings(&mut x);
+                without_timings(&mut y);
+                assert_eq!(x, y, "report numbers differ ({})", other.display());
+            } else if name != "report.html" {
+                assert!(a == b, "{name} differs between {} and {}", runs[0].display(), other.display());
+            }
+        }
+    }
+}
