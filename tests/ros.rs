@@ -192,3 +192,32 @@ fn bag_record_captures_a_played_bag_completely() {
     assert_eq!(count("/PSM1/measured_cp"), 703, "every reliable sample recorded: {topics:?}");
     assert_eq!(count("/console/coag"), 3);
 }
+
+/// Kinematics at 1 kHz with repeated computations, garbage, a vanishing client and removed
+/// plan files (`tests/ros/soak.sh`; SOAK_SECONDS=600 for the long run).
+#[test]
+fn soak_at_1khz_with_faults_keeps_every_sample_and_flat_memory() {
+    let r = scenario("soak");
+    let played = &r["played"];
+    let poses = played["poses"].as_u64().unwrap();
+    let secs = played["seconds"].as_f64().unwrap();
+    assert!(poses as f64 / secs > 900.0, "{poses} poses in {secs:.1} s is not 1 kHz");
+    let injected = r["injected"]["sent"].as_u64().unwrap();
+    let s = &r["status"];
+    // Every sample published reached the node (the kinematics QoS is best effort, but on
+    // loopback nothing is lost), and each was accepted or counted.
+    let received = s["received"].as_u64().unwrap();
+    assert_eq!(received, poses + injected, "received {received} of {poses} poses + {injected} injected");
+    assert_eq!(s["points"].as_u64(), Some(1500), "swab capped at swab.max_points");
+    // Dropped = the injected garbage + samples beyond the cap.
+    assert!(s["dropped"].as_u64().unwrap() >= injected);
+    assert_eq!(r["alive"], 1);
+    let c = &r["calls"];
+    assert_eq!(c["answered"], c["calls"], "every call answered: {c}");
+    assert!(c["succeeded"].as_u64().unwrap() >= 2, "{c}");
+    // Memory flat: after the first computation, later ones do not grow the node.
+    let rss: Vec<u64> = r["memory"]["rss_after_each_success_kib"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap()).collect();
+    let (first, last) = (rss[0], *rss.last().unwrap());
+    assert!(last < first + 32 * 1024, "RSS grew from {first} to {last} KiB over {} computations", rss.len());
+    assert_eq!(r["final_compute"]["success"], true, "{}", r["final_compute"]);
+}

@@ -2,6 +2,7 @@
 std_msgs/Header header
 string state                   # idle | recording | computing | done | error
 uint32 points                  # accepted swab points
-uint32 dropped                 # samples dropped (stamp 0, NaN, outside workspace, too close)
+uint32 dropped                 # samples rejected (stamp 0, NaN, wrong frame, outside workspace, swab full) or malformed
+uint32 received                # kinematics samples received since start, valid or not
 float32 progress               # 0..1 while computing
 string message

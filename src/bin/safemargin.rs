@@ -208,6 +208,13 @@ enum BagCommand {
         /// Wait this long for a subscriber before playing (s).
         #[arg(long, default_value_t = 20.0)]
         wait: f64,
+        /// Play the bag back to back (stamps shifted each time) for this many seconds: a
+        /// sustained stream, e.g. `--rate 10` turns the 100 Hz bag into 1 kHz.
+        #[arg(long = "for")]
+        for_secs: Option<f64>,
+        /// Print what was published as JSON on stdout.
+        #[arg(long)]
+        json: bool,
     },
 }
 
@@ -542,9 +549,17 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                         }
                     }
                 }
-                BagCommand::Play { bag, rate, repeat, wait } => loop {
-                    let n = safemargin::ros::node::tools::play(&bag, rate, std::time::Duration::from_secs_f64(wait)).map_err(anyhow::Error::msg)?;
-                    eprintln!("played {n} messages from {}", bag.display());
+                BagCommand::Play { bag, rate, repeat, wait, for_secs, json } => loop {
+                    let for_duration = match for_secs {
+                        Some(s) if s.is_finite() && s > 0.0 => Some(std::time::Duration::from_secs_f64(s)),
+                        Some(s) => anyhow::bail!("--for {s}: must be a positive number of seconds"),
+                        None => None,
+                    };
+                    let n = safemargin::ros::node::tools::play(&bag, rate, std::time::Duration::from_secs_f64(wait), for_duration).map_err(anyhow::Error::msg)?;
+                    if json {
+                        println!("{}", serde_json::to_string(&n)?);
+                    }
+                    eprintln!("played {} poses and {} pedal messages ({} loops, {:.1} s) from {}", n.poses, n.joys, n.loops, n.seconds, bag.display());
                     if !repeat {
                         break;
                     }

@@ -7,7 +7,7 @@
 //! safemargin_node call compute_margin [--alpha A] [--nr N] [--method M] [--seed S] [--node /safemargin] [--timeout S]
 //! safemargin_node latched [--node /safemargin] [--timeout S]
 //! safemargin_node status [--node /safemargin] [--timeout S]
-//! safemargin_node inject [--topic /PSM1/measured_cp] [--frame PSM1_base]   (fault tests)
+//! safemargin_node inject [--topic /PSM1/measured_cp] [--frame PSM1_base] [--oversized]   (fault tests)
 //! ```
 
 use std::path::PathBuf;
@@ -63,7 +63,8 @@ fn run() -> Result<(), String> {
         Some("inject") => {
             let topic = flag::<String>(rest, "--topic")?.unwrap_or_else(|| "/PSM1/measured_cp".into());
             let frame = flag::<String>(rest, "--frame")?.unwrap_or_else(|| "PSM1_base".into());
-            let n = tools::inject_bad_samples(&topic, &frame, timeout)?;
+            let oversized = rest.iter().any(|a| a == "--oversized");
+            let n = tools::inject_bad_samples(&topic, &frame, timeout, oversized)?;
             println!("{{\"sent\":{n}}}");
             Ok(())
         }

@@ -218,6 +218,7 @@ pub struct Status {
     pub state: String,
     pub points: u32,
     pub dropped: u32,
+    pub received: u32,
     pub progress: f32,
     pub message: String,
 }

@@ -10,7 +10,7 @@ use crate::error::VolumeError;
 use crate::math::{Matrix3, Matrix4, Point3, Vector3};
 
 /// Largest voxel count any reader accepts (guards against absurd headers).
-pub const MAX_VOXELS: usize = 1 << 30;
+pub const MAX_VOXELS: usize = 1 << 28;
 
 /// Physical geometry of a voxel grid: its size and the affine `world_from_index` (LPS mm).
 #[derive(Debug, Clone, PartialEq)]

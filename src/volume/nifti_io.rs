@@ -53,6 +53,7 @@ fn ras_lps_flip() -> Matrix4 {
 /// Read a NIfTI labelmap (integer types; float types only if every value is a non-negative
 /// integer).
 pub fn read(path: &Path) -> Result<LabelVolume, VolumeError> {
+    check_header_before_reading(path)?;
     let obj = ReaderOptions::new().read_file(path).map_err(|e| match e {
         nifti::NiftiError::Io(io) => VolumeError::Io { path: path.to_path_buf(), source: io },
         other => nerr(path, other.to_string()),
@@ -93,6 +94,40 @@ pub fn read(path: &Path) -> Result<LabelVolume, VolumeError> {
         LabelData::U32(out)
     };
     Ok(LabelVolume { geometry, layers: vec![data] })
+}
+
+/// Read only the header and refuse, before the volume is allocated, dimensions over the
+/// voxel limit or (uncompressed files) a file too short for the data its header declares:
+/// a 348-byte header may not make the reader allocate gigabytes.
+fn check_header_before_reading(path: &Path) -> Result<(), VolumeError> {
+    let h = NiftiHeader::from_file(path).map_err(|e| match e {
+        nifti::NiftiError::Io(io) => VolumeError::Io { path: path.to_path_buf(), source: io },
+        other => nerr(path, other.to_string()),
+    })?;
+    let nd = h.dim[0];
+    if !(1..=7).contains(&nd) {
+        return Err(nerr(path, format!("dim[0] = {nd}: must be 1..7")));
+    }
+    let mut n: u64 = 1;
+    for &d in &h.dim[1..=nd as usize] {
+        if d == 0 {
+            return Err(nerr(path, format!("dim {:?} has a zero extent", &h.dim[1..=nd as usize])));
+        }
+        n = n.saturating_mul(d as u64);
+    }
+    if n > MAX_VOXELS as u64 {
+        return Err(nerr(path, format!("dim {:?} exceeds the limit of {MAX_VOXELS} voxels", &h.dim[1..=nd as usize])));
+    }
+    let bytes_per_voxel = (h.bitpix.max(8) as u64).div_ceil(8);
+    let gz = path.extension().is_some_and(|e| e.eq_ignore_ascii_case("gz"));
+    if !gz {
+        let len = std::fs::metadata(path).map_err(|e| VolumeError::Io { path: path.to_path_buf(), source: e })?.len();
+        let need = (h.vox_offset.max(352.0) as u64).saturating_add(n.saturating_mul(bytes_per_voxel));
+        if len < need {
+            return Err(nerr(path, format!("truncated: {len} bytes, the header declares {need}")));
+        }
+    }
+    Ok(())
 }
 
 /// Write a u8 labelmap as NIfTI-1 (`.nii` or `.nii.gz` by extension) with sform and qform.
@@ -165,5 +200,35 @@ mod tests {
         let p = dir.path().join("bad.nii");
         std::fs::write(&p, vec![7u8; 400]).unwrap();
         assert!(read(&p).is_err());
+    }
+
+    /// A header whose dims claim more voxels than the file holds (or than the limit) is
+    /// refused from the header alone, before any volume is allocated.
+    #[test]
+    fn absurd_or_truncated_dims_are_refused_before_allocation() {
+        let g = Geometry::axis_aligned([4, 4, 4], Point3::new(0.0, 0.0, 0.0), 1.0).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("ok.nii");
+        write_labelmap(&p, &g, &[0u8; 64]).unwrap();
+        let bytes = std::fs::read(&p).unwrap();
+        // dim[1..4] are i16 at offsets 42, 44, 46 (little-endian as we write them).
+        let with_dims = |d: [i16; 3]| {
+            let mut b = bytes.clone();
+            for (k, v) in d.iter().enumerate() {
+                b[42 + 2 * k..44 + 2 * k].copy_from_slice(&v.to_le_bytes());
+            }
+            b
+        };
+        let big = dir.path().join("big.nii");
+        std::fs::write(&big, with_dims([32767, 32767, 32767])).unwrap();
+        let e = read(&big).unwrap_err().to_string();
+        assert!(e.contains("exceeds the limit"), "{e}");
+        let short = dir.path().join("short.nii");
+        std::fs::write(&short, with_dims([100, 100, 100])).unwrap();
+        let e = read(&short).unwrap_err().to_string();
+        assert!(e.contains("truncated"), "{e}");
+        let zero = dir.path().join("zero.nii");
+        std::fs::write(&zero, with_dims([4, 0, 4])).unwrap();
+        assert!(read(&zero).is_err());
     }
 }

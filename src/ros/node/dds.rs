@@ -105,6 +105,15 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
     let pub_overlay = latched!(MarkerArray, "~/overlay", "visualization_msgs", "MarkerArray");
     let pub_risk = latched!(MarginRisk, "~/margin_risk", "safemargin", "MarginRisk");
     let pub_reg = latched!(TransformStamped, "~/registration", "geometry_msgs", "TransformStamped");
+    // RustDDS 0.15 keeps a writer's samples until every matched reader has acknowledged
+    // them, and with no reader matched it keeps up to 8192 of them whatever the KeepLast
+    // depth (writer.rs, remove_all_acked_changes_but_keep_depth): ~15 MB per computation
+    // and a growing swab cloud twice a second. So the results and the swab cloud are only
+    // published while a reader is matched, and the newest sample is re-published when a
+    // new reader matches: latched for late joiners, with a history of one.
+    let mut held: Option<crate::ros::node::ComputeOutputs> = None;
+    let mut matched = [0usize; 6]; // margin, tumor, overlay, risk, registration, swab
+    let mut last_match_check = Instant::now();
     let pub_swab = latched!(PointCloud2, "~/swab", "sensor_msgs", "PointCloud2");
     let pub_status = latched!(Status, "~/status", "safemargin", "Status");
     // Services.
@@ -134,13 +143,18 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
     let mut last_status: Option<Status> = None;
     let mut last_swab_pub = Instant::now() - Duration::from_secs(10);
     let mut swab_published = usize::MAX;
-    let publish_status = |core: &NodeCore, last: &mut Option<Status>| {
+    // State and message changes go out at once; counter and progress changes at ≤ 5 Hz
+    // (kinematics arrive at up to 1 kHz), always including the latest values.
+    let mut last_status_at = Instant::now() - Duration::from_secs(10);
+    let mut publish_status = |core: &NodeCore, last: &mut Option<Status>| {
         let mut s = core.status(now_ns());
-        let changed = last.as_ref().is_none_or(|l| l.state != s.state || l.points != s.points || l.dropped != s.dropped || (l.progress - s.progress).abs() > 0.01 || l.message != s.message);
-        if changed {
+        let event = last.as_ref().is_none_or(|l| l.state != s.state || l.message != s.message);
+        let counters = last.as_ref().is_some_and(|l| l.points != s.points || l.dropped != s.dropped || l.received != s.received || (l.progress - s.progress).abs() > 0.01);
+        if event || (counters && last_status_at.elapsed() >= Duration::from_millis(200)) {
             s.header.stamp = Time::from_ns(now_ns());
             let _ = pub_status.publish(s.clone());
             *last = Some(s);
+            last_status_at = Instant::now();
         }
     };
     while !stop.load(std::sync::atomic::Ordering::SeqCst) {
@@ -149,11 +163,13 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
         for _ in 0..10_000 {
             match cp_sub.take() {
                 Ok(Some((msg, _))) => {
+                    core.received += 1;
                     core.on_pose(&msg);
                     busy = true;
                 }
                 Ok(None) => break,
                 Err(e) => {
+                    core.received += 1;
                     core.malformed += 1;
                     tracing::warn!("malformed message on {cp_name}: {e:?}");
                 }
@@ -244,17 +260,11 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
         if let Some(result) = core.poll_compute() {
             let resp = match result {
                 Ok(out) => {
-                    let _ = pub_margin.publish(out.margin_mesh);
-                    let _ = pub_tumor.publish(out.tumor_mesh);
-                    let _ = pub_overlay.publish(out.overlay);
-                    let _ = pub_reg.publish(out.registration);
-                    // The risk of the published (first) margin: its per-vertex arrays align with
-                    // ~/margin_mesh.
-                    if let Some(risk) = out.risks.into_iter().next() {
-                        let _ = pub_risk.publish(risk);
-                    }
+                    held = Some(out.clone());
+                    matched = [usize::MAX; 6]; // publish the new result to every matched reader
+                    last_match_check = Instant::now() - Duration::from_secs(10);
                     tracing::info!("{}", out.response.message);
-                    out.response
+                    out.response.clone()
                 }
                 Err(e) => {
                     tracing::error!("computation failed: {e}");
@@ -267,9 +277,47 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
                 }
             }
         }
-        // Swab cloud at ≤ 2 Hz, status on change.
+        // Latched results and swab cloud: at ≤ 2 Hz, look for newly matched readers.
+        if last_match_check.elapsed() > Duration::from_millis(500) {
+            last_match_check = Instant::now();
+            let now: [usize; 6] = [
+                pub_margin.get_subscription_count(&node),
+                pub_tumor.get_subscription_count(&node),
+                pub_overlay.get_subscription_count(&node),
+                pub_risk.get_subscription_count(&node),
+                pub_reg.get_subscription_count(&node),
+                pub_swab.get_subscription_count(&node),
+            ];
+            let fresh = |k: usize| now[k] > 0 && (matched[k] == usize::MAX || now[k] > matched[k]);
+            if let Some(out) = &held {
+                if fresh(0) {
+                    let _ = pub_margin.publish(out.margin_mesh.clone());
+                }
+                if fresh(1) {
+                    let _ = pub_tumor.publish(out.tumor_mesh.clone());
+                }
+                if fresh(2) {
+                    let _ = pub_overlay.publish(out.overlay.clone());
+                }
+                // The risk of the published (first) margin: its per-vertex arrays align with
+                // ~/margin_mesh.
+                if fresh(3) {
+                    if let Some(risk) = out.risks.first() {
+                        let _ = pub_risk.publish(risk.clone());
+                    }
+                }
+                if fresh(4) {
+                    let _ = pub_reg.publish(out.registration.clone());
+                }
+            }
+            if fresh(5) {
+                swab_published = usize::MAX;
+            }
+            matched = now;
+        }
+        // Swab cloud at ≤ 2 Hz while a reader is matched, status on change.
         let n = core.recorder.points().len();
-        if n != swab_published && last_swab_pub.elapsed() > Duration::from_millis(500) {
+        if matched[5] > 0 && n != swab_published && last_swab_pub.elapsed() > Duration::from_millis(500) {
             let frame = core.recorder.frame().unwrap_or("").to_string();
             let _ = pub_swab.publish(crate::ros::convert::point_cloud(core.recorder.points(), &frame, now_ns()));
             swab_published = n;

@@ -54,6 +54,7 @@ pub fn load_plan(p: &NodeParams, base_dir: Option<&Path>) -> crate::Result<PlanB
 }
 
 /// Everything one computation publishes.
+#[derive(Clone)]
 pub struct ComputeOutputs {
     pub response: ComputeMarginResponse,
     pub margin_mesh: Marker,
@@ -160,6 +161,8 @@ pub struct NodeCore {
     pub state: &'static str,
     pub message: String,
     pub malformed: u64,
+    /// Kinematics samples received (valid, rejected or malformed) since start.
+    pub received: u64,
     pub progress: Arc<AtomicU64>,
     pub job: Option<JoinHandle<Result<ComputeOutputs, String>>>,
     pub job_nr: usize,
@@ -193,7 +196,7 @@ impl NodeCore {
             }
         };
         let last_frame = recorder.frame().unwrap_or("").to_string();
-        Self { params, recorder, journal, plan, state, message, malformed: 0, progress: Arc::new(AtomicU64::new(0)), job: None, job_nr: 0, last_frame }
+        Self { params, recorder, journal, plan, state, message, malformed: 0, received: 0, progress: Arc::new(AtomicU64::new(0)), job: None, job_nr: 0, last_frame }
     }
 
     pub fn on_pose(&mut self, msg: &PoseStamped) -> Verdict {
@@ -301,6 +304,7 @@ impl NodeCore {
             state: self.state.to_string(),
             points: self.recorder.points().len() as u32,
             dropped: (self.recorder.dropped.rejected() + self.malformed) as u32,
+            received: self.received.min(u32::MAX as u64) as u32,
             progress,
             message: self.message.clone(),
         }

@@ -42,6 +42,10 @@ where
         .map_err(|e| format!("{e:?}"))?;
     smol::block_on(with_timeout(timeout, service, async {
         client.wait_for_service(&node).await;
+        // Our side has matched the server; give the server time to match our request writer
+        // and response reader too. Volatile endpoints drop what is sent before both sides
+        // match, and a lost request would leave us waiting for the timeout.
+        smol::Timer::after(Duration::from_millis(500)).await;
         client.async_call_service(req).await.map_err(|e| format!("{service}: {e:?}"))
     }))
 }
@@ -142,10 +146,21 @@ pub fn read_latched(node_fqn: &str, timeout: Duration) -> Result<LatchedOutputs,
     })
 }
 
+/// What [`play`] published.
+#[derive(Debug, Clone, Copy, Default, serde::Serialize)]
+pub struct Played {
+    pub poses: usize,
+    pub joys: usize,
+    pub loops: usize,
+    pub seconds: f64,
+}
+
 /// Publish a bag's PoseStamped and Joy messages into the graph with their original timing
-/// (scaled by `rate`), waiting up to `wait_for_subscriber` for a reader first. Returns the
-/// number of messages published.
-pub fn play(bag: &std::path::Path, rate: f64, wait_for_subscriber: Duration) -> Result<usize, String> {
+/// (scaled by `rate`), waiting up to `wait_for_subscriber` for a reader first. With
+/// `for_duration`, the bag is played again and again, back to back with stamps shifted by
+/// its length each time, until that much time has passed (a sustained stream for soak
+/// tests). Returns what was published.
+pub fn play(bag: &std::path::Path, rate: f64, wait_for_subscriber: Duration, for_duration: Option<Duration>) -> Result<Played, String> {
     let (_, msgs) = read_bag(bag).map_err(|e| e.to_string())?;
     let mut node = client_node("safemargin_player")?;
     let mut pose_pubs = std::collections::HashMap::new();
@@ -171,31 +186,44 @@ pub fn play(bag: &std::path::Path, rate: f64, wait_for_subscriber: Duration) -> 
     }
     std::thread::sleep(Duration::from_millis(500));
     let t0 = msgs.first().map(|m| m.log_time_ns).unwrap_or(0);
+    let span_ns = msgs.last().map(|m| m.log_time_ns.saturating_sub(t0)).unwrap_or(0) + 10_000_000;
     let rate = if rate > 0.0 { rate } else { 1.0 };
     let begin = Instant::now();
-    let mut sent = 0;
-    for m in &msgs {
-        let due = Duration::from_secs_f64(m.log_time_ns.saturating_sub(t0) as f64 / 1e9 / rate);
-        if let Some(wait) = due.checked_sub(begin.elapsed()) {
-            std::thread::sleep(wait);
+    let mut out = Played::default();
+    loop {
+        let shift_ns = span_ns * out.loops as u64;
+        for m in &msgs {
+            let due = Duration::from_secs_f64((m.log_time_ns.saturating_sub(t0) + shift_ns) as f64 / 1e9 / rate);
+            if let Some(wait) = due.checked_sub(begin.elapsed()) {
+                std::thread::sleep(wait);
+            }
+            let shift = |h: &mut Header| h.stamp = Time::from_ns(h.stamp.to_ns().saturating_add(shift_ns as i64));
+            if let Some(p) = pose_pubs.get(&m.topic) {
+                if let Ok(mut v) = decode_cdr::<PoseStamped>(&m.data) {
+                    shift(&mut v.header);
+                    if p.publish(v).is_ok() {
+                        out.poses += 1;
+                    }
+                }
+            } else if let Some(p) = joy_pubs.get(&m.topic) {
+                if let Ok(mut v) = decode_cdr::<Joy>(&m.data) {
+                    shift(&mut v.header);
+                    if p.publish(v).is_ok() {
+                        out.joys += 1;
+                    }
+                }
+            }
         }
-        if let Some(p) = pose_pubs.get(&m.topic) {
-            if let Ok(v) = decode_cdr::<PoseStamped>(&m.data) {
-                if p.publish(v).is_ok() {
-                    sent += 1;
-                }
-            }
-        } else if let Some(p) = joy_pubs.get(&m.topic) {
-            if let Ok(v) = decode_cdr::<Joy>(&m.data) {
-                if p.publish(v).is_ok() {
-                    sent += 1;
-                }
-            }
+        out.loops += 1;
+        match for_duration {
+            Some(d) if begin.elapsed() < d => {}
+            _ => break,
         }
     }
+    out.seconds = begin.elapsed().as_secs_f64();
     // Let reliable delivery finish before the process exits.
     std::thread::sleep(Duration::from_millis(1000));
-    Ok(sent)
+    Ok(out)
 }
 
 /// Read the node's latched `~/status`.
@@ -222,8 +250,9 @@ pub fn read_status(node_fqn: &str, timeout: Duration) -> Result<Status, String> 
 }
 
 /// Publish bad samples on a PoseStamped topic, for fault tests: a payload of another type
-/// (malformed CDR for the reader), NaN and infinite positions, stamp-0 samples, a wrong frame.
-pub fn inject_bad_samples(topic: &str, frame: &str, wait_for_subscriber: Duration) -> Result<usize, String> {
+/// (malformed CDR for the reader), NaN and infinite positions, stamp-0 samples, a wrong frame;
+/// with `oversized`, also one 4 MB message of another type.
+pub fn inject_bad_samples(topic: &str, frame: &str, wait_for_subscriber: Duration, oversized: bool) -> Result<usize, String> {
     let mut node = client_node("safemargin_injector")?;
     let n = Name::parse(topic).map_err(|e| format!("{e:?}"))?;
     let t = node.create_topic(&n, MessageTypeName::new("geometry_msgs", "PoseStamped"), &reliable(false, 100)).map_err(|e| format!("{e:?}"))?;
@@ -245,6 +274,10 @@ pub fn inject_bad_samples(topic: &str, frame: &str, wait_for_subscriber: Duratio
         sent += good.publish(pose(0.01 * i as f64, Time::default(), frame)).is_ok() as usize;
         sent += good.publish(pose(0.02 * i as f64, stamp, "some_other_frame")).is_ok() as usize;
         std::thread::sleep(Duration::from_millis(20));
+    }
+    if oversized {
+        // A 4 MB payload of another type on the same topic (fragmented by DDS).
+        sent += garbage.publish(Joy { header: Header::default(), axes: vec![f32::NAN; 1 << 19], buttons: vec![-1; 1 << 19] }).is_ok() as usize;
     }
     std::thread::sleep(Duration::from_millis(1000));
     Ok(sent)

@@ -1,0 +1,80 @@
+#!/usr/bin/env bash
+# The paper's Table II, reproduced and made fair (issue 5). Prints Markdown:
+#   1. both methods at the paper's settings (--preset paper) and at our defaults, on the
+#      built-in phantom and on the shipped real kidney with an implanted 25 mm tumor
+#      (Nr 25 000 each);
+#   2. equal risk: the variable margin regrown to the risk the uniform margin achieved
+#      (same seed, same ensemble), volumes compared;
+#   3. voxel size: 0.4 vs 0.2 mm (our defaults, the 1 mm ensemble grid to keep it short).
+# Runs go to target/table2/. About 15 minutes on 2 cores.
+#   bench/table2.sh            NR=5000 bench/table2.sh   (quicker, noisier)
+set -euo pipefail
+root="$(cd "$(dirname "$0")/.." && pwd)"
+cargo build --release --quiet --manifest-path "$root/Cargo.toml" --bin safemargin
+bin="$root/target/release/safemargin"
+out="$root/target/table2"
+nr="${NR:-25000}"
+mkdir -p "$out"
+real_seg="$root/../shared/data/kidney_phantom/Kidney_Segmentation.seg.nrrd"
+if [ ! -d "$out/real-case" ]; then
+  "$bin" phantom --kidney-from "$real_seg" --kidney-segment "right kidney" --tumor-diameter 25 --out "$out/real-case" >/dev/null
+fi
+demo() { "$bin" demo --quiet --overwrite --nr "$nr" --out "$@" >/dev/null; }
+plan() {
+  local dir="$1"; shift
+  "$bin" plan --quiet --overwrite --nr "$nr" --segmentation "$out/real-case/phantom.seg.nrrd" --swab "$out/real-case/swab.csv" \
+    --guess "$out/real-case/initial_guess.json" --truth "$out/real-case/ground_truth.json" --out "$dir" "$@" >/dev/null
+}
+[ -f "$out/phantom-paper/report.json" ] || demo "$out/phantom-paper" --preset paper
+[ -f "$out/phantom-default/report.json" ] || demo "$out/phantom-default"
+[ -f "$out/real-paper/report.json" ] || plan "$out/real-paper" --preset paper
+[ -f "$out/real-default/report.json" ] || plan "$out/real-default"
+# Equal risk: the variable margin at the uniform margin's achieved risk.
+for c in phantom-default real-default phantom-paper; do
+  a=$(python3 -c "import json,sys; m={x['method']:x for x in json.load(open(sys.argv[1]))['margins']}; print(max(m['uniform']['risk'], 1e-9))" "$out/$c/report.json")
+  if [ ! -f "$out/$c-equal/report.json" ]; then
+    extra=(); [[ $c == *paper ]] && extra=(--preset paper)
+    if [[ $c == phantom* ]]; then demo "$out/$c-equal" "${extra[@]}" --methods variable --alpha "$a"; else plan "$out/$c-equal" "${extra[@]}" --methods variable --alpha "$a"; fi
+  fi
+done
+grid="$out/grid.yaml"
+printf 'registration:\n  ensemble_grid_mm: 1.0\n' > "$grid"
+[ -f "$out/voxel-0.4/report.json" ] || demo "$out/voxel-0.4" --config "$grid"
+[ -f "$out/voxel-0.2/report.json" ] || demo "$out/voxel-0.2" --config "$grid" --spacing 0.2
+python3 - "$out" <<'PY'
+import json, os, sys
+out = sys.argv[1]
+def rep(name):
+    return json.load(open(os.path.join(out, name, "report.json")))
+def t2(title, runs):
+    print(f"\n{title}\n")
+    cols = []
+    for label, name in runs:
+        r = rep(name)
+        for m in r["margins"]:
+            cols.append((f"{label} {m['method']}", m, r))
+    print("| metric | " + " | ".join(c[0] for c in cols) + " |")
+    print("|---|" + "---|" * len(cols))
+    rows = [
+        ("margin volume (cm³)", lambda m, r: f"{m['margin_volume_cm3']:.2f}"),
+        ("final positive-margin probability", lambda m, r: f"{m['risk']:.4f}"),
+        ("final-shell Mahalanobis distance, mean ± std", lambda m, r: f"{m['shell_mahalanobis_mean']:.2f} ± {m['shell_mahalanobis_std']:.2f}"),
+        ("kidney tissue in margin (cm³)", lambda m, r: f"{m['kidney_in_margin_cm3']:.2f}"),
+        ("thickness min / mean / max (mm)", lambda m, r: f"{m['thickness_min_mm']:.1f} / {m['thickness_mean_mm']:.1f} / {m['thickness_max_mm']:.1f}"),
+        ("growth iterations", lambda m, r: str(m["iterations"])),
+        ("growth time (s)", lambda m, r: f"{m['growth_seconds']:.1f}"),
+        ("ensemble time (s)", lambda m, r: f"{r['timings']['ensemble_s']:.1f}"),
+    ]
+    for name, f in rows:
+        print(f"| {name} | " + " | ".join(f(m, r) for _, m, r in cols) + " |")
+t2("Table II at the paper's settings (--preset paper)", [("phantom", "phantom-paper"), ("real kidney", "real-paper")])
+t2("The same with our defaults", [("phantom", "phantom-default"), ("real kidney", "real-default")])
+print("\nEqual risk: the variable margin regrown to the risk the uniform margin achieved\n")
+print("| case | uniform risk | uniform cm³ | variable at that risk: risk | variable cm³ | variable / uniform |")
+print("|---|---|---|---|---|---|")
+for c in ["phantom-default", "real-default", "phantom-paper"]:
+    u = {m["method"]: m for m in rep(c)["margins"]}["uniform"]
+    v = rep(c + "-equal")["margins"][0]
+    print(f"| {c} | {u['risk']:.4f} | {u['margin_volume_cm3']:.2f} | {v['risk']:.4f} | {v['margin_volume_cm3']:.2f} | {v['margin_volume_cm3'] / u['margin_volume_cm3']:.2f} |")
+t2("Voxel size (phantom, our defaults, 1 mm ensemble grid)", [("0.4 mm", "voxel-0.4"), ("0.2 mm", "voxel-0.2")])
+PY

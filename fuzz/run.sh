@@ -1,0 +1,37 @@
+#!/usr/bin/env bash
+# Fuzz every parser of untrusted bytes (cargo fuzz / libFuzzer, stable toolchain: no
+# sanitizer instrumentation, `-s none`; Rust's own bounds and overflow checks are the
+# oracle, with debug assertions on).
+#
+#   fuzz/run.sh [SECONDS_PER_TARGET] [TARGET...]     # default 60 s, every target
+#
+# Seeds come from our own writers and the shipped bag (examples/fuzz_seeds.rs) into
+# fuzz/corpus/<target>/ (ignored by git, grown by the runs). Crashes land in
+# fuzz/artifacts/<target>/ and fail the script; each becomes a regression test in
+# tests/fuzz_regressions.rs. Prints the executions per target.
+set -euo pipefail
+root="$(cd "$(dirname "$0")/.." && pwd)"
+secs="${1:-60}"
+shift || true
+targets=("$@")
+if [ ${#targets[@]} -eq 0 ]; then
+  targets=(nrrd seg_nrrd nifti stl swab_csv transform_json config_yaml node_params cdr bag)
+fi
+command -v cargo-fuzz >/dev/null || cargo install cargo-fuzz --locked --quiet
+cd "$root"
+cargo run --release --quiet --example fuzz_seeds -- fuzz/corpus
+cd fuzz
+cargo fuzz build -s none --release --debug-assertions "${targets[@]:0:1}" >/dev/null 2>&1 || true
+status=0
+for t in "${targets[@]}"; do
+  log="$root/target/fuzz-$t.log"
+  mkdir -p "$root/target" "artifacts/$t"
+  if cargo fuzz run -s none --release --debug-assertions "$t" "corpus/$t" -- -max_total_time="$secs" -rss_limit_mb=2048 -max_len=65536 -print_final_stats=1 >"$log" 2>&1; then
+    execs=$(grep -E "^stat::number_of_executed_units" "$log" | awk '{print $2}')
+    echo "$t: ${secs} s, ${execs:-?} executions, no crash"
+  else
+    echo "$t: CRASH or error, see $log and fuzz/artifacts/$t/" >&2
+    status=1
+  fi
+done
+exit $status
