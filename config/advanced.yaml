@@ -40,3 +40,5 @@ margin:
   max_iterations: 5000
   exclude_wrong_fits: false    # true: leave wrong-fit members out of the risk (stated in the report)
   methods: both                # variable | uniform | both
+report:
+  calibration: null             # a `safemargin validate` validate.json to show in report.html

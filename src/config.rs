@@ -1,7 +1,7 @@
 //! Configuration: serde structs with defaults in code that reject unknown keys; a YAML file
 //! → CLI overrides → [`Config::validate`] → a checked config reaching the core.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
@@ -149,6 +149,15 @@ pub struct Config {
     pub registration: RegistrationConfig,
     pub ensemble: EnsembleOptions,
     pub margin: MarginConfig,
+    pub report: ReportConfig,
+}
+
+/// What `report.html` includes beyond the run itself.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ReportConfig {
+    /// A `safemargin validate` summary (`validate.json`) to show as the calibration evidence.
+    pub calibration: Option<PathBuf>,
 }
 
 impl Default for Config {
@@ -160,6 +169,7 @@ impl Default for Config {
             registration: RegistrationConfig::default(),
             ensemble: EnsembleOptions::default(),
             margin: MarginConfig::default(),
+            report: ReportConfig::default(),
         }
     }
 }
@@ -210,6 +220,11 @@ impl Config {
 
     /// Check every field; the error names the field and the value.
     pub fn validate(&self) -> Result<(), ConfigError> {
+        if let Some(p) = &self.report.calibration {
+            if !p.is_file() {
+                return Err(ConfigError::field("report.calibration", p.display(), "no such file (a `safemargin validate` validate.json)"));
+            }
+        }
         let g = &self.grid;
         if !(g.spacing_mm >= 0.05 && g.spacing_mm <= 5.0) {
             return Err(ConfigError::field("grid.spacing_mm", g.spacing_mm, "must be in [0.05, 5] mm"));

@@ -8,6 +8,8 @@
 //! (II-C) and point risk (II-D) → margin growth (II-E) → outputs. See [`pipeline`] for the
 //! entry point and `ARCHITECTURE.md` for the module map.
 
+#![forbid(unsafe_code)]
+
 pub mod app;
 pub mod bag;
 pub mod bench;

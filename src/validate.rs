@@ -17,7 +17,7 @@
 
 use std::path::Path;
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use statrs::distribution::{Beta, ContinuousCDF};
 
 use crate::config::Config;
@@ -29,7 +29,7 @@ use crate::math::Iso3;
 use crate::phantom::{simulate_swab, SwabOptions, TumorPlacement};
 use crate::pipeline::{Case, Plan};
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct ValidateOptions {
     /// Simulated surgeries M.
     pub surgeries: usize,
@@ -55,7 +55,7 @@ impl ValidateOptions {
 }
 
 /// One surgery, one method, one α.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct SurgeryOutcome {
     pub surgery: usize,
     pub method: Method,
@@ -68,7 +68,7 @@ pub struct SurgeryOutcome {
 }
 
 /// One simulated surgery's registration.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct SurgeryRegistration {
     pub surgery: usize,
     pub nominal_rmse_mm: f64,
@@ -80,7 +80,7 @@ pub struct SurgeryRegistration {
     pub truth_d2_at_tumor: f64,
 }
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct CalibrationRow {
     pub method: Method,
     pub alpha: f64,
@@ -95,7 +95,7 @@ pub struct CalibrationRow {
     pub consistent: bool,
 }
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct OutOfSample {
     pub method: Method,
     pub alpha: f64,
@@ -105,7 +105,7 @@ pub struct OutOfSample {
     pub exceeding: usize,
 }
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct ValidateReport {
     pub options: ValidateOptions,
     pub metric: String,

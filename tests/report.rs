@@ -126,6 +126,14 @@ fn validate_keeps_the_promise_for_the_default_configuration() {
     assert_eq!(std::fs::read_to_string(out.join("surgeries.csv")).unwrap().lines().count(), 1 + 24 * 4);
     assert!(std::fs::metadata(out.join("calibration.png")).unwrap().len() > 10_000);
     assert_eq!(j["out_of_sample"].as_array().unwrap().len(), 4);
+
+    // The evidence goes into a planning report on request.
+    let run = dir.path().join("run");
+    ok(bin().args(["demo", "--nr", "200", "--quiet", "--out"]).arg(&run).arg("--calibration").arg(out.join("validate.json")));
+    let html = std::fs::read_to_string(run.join("report.html")).unwrap();
+    assert!(html.contains("24 simulated surgeries"), "calibration evidence missing from report.html");
+    let e = String::from_utf8(bin().args(["demo", "--nr", "200", "--quiet", "--calibration", "/nonexistent/validate.json", "--out"]).arg(dir.path().join("x")).output().unwrap().stderr).unwrap();
+    assert!(e.contains("report.calibration"), "{e}");
 }
 
 fn without_timings(v: &mut Value) {

@@ -1,6 +1,8 @@
 //! `safemargin` command-line tool: parses arguments, sets up logging and progress bars,
 //! builds the checked configuration and calls the library (`safemargin::app`).
 
+#![forbid(unsafe_code)]
+
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -279,6 +281,9 @@ struct Common {
     exclude_wrong_fits: bool,
     #[arg(long)]
     bootstrap: bool,
+    /// Show this `safemargin validate` summary (validate.json) in report.html.
+    #[arg(long)]
+    calibration: Option<PathBuf>,
     /// Replace an existing output directory.
     #[arg(long)]
     overwrite: bool,
@@ -331,6 +336,9 @@ impl Common {
         c.margin.corners |= self.corners;
         c.margin.exclude_wrong_fits |= self.exclude_wrong_fits;
         c.ensemble.bootstrap |= self.bootstrap;
+        if let Some(p) = &self.calibration {
+            c.report.calibration = Some(p.clone());
+        }
         c.validate()?;
         Ok(c)
     }

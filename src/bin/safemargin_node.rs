@@ -10,6 +10,8 @@
 //! safemargin_node inject [--topic /PSM1/measured_cp] [--frame PSM1_base] [--oversized]   (fault tests)
 //! ```
 
+#![forbid(unsafe_code)]
+
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Duration;

@@ -129,7 +129,7 @@ pub fn write(path: &Path, p: &PageInputs) -> Result<(), OutputError> {
             }
             h += "</table>\n";
         }
-        None => h += "<h2>Calibration evidence</h2><p>Not included in this run. <code>safemargin validate</code> measures, over simulated surgeries with a known truth, how often the promise holds (calibration.csv, calibration.png); see the README's calibration section for the current figures.</p>\n",
+        None => h += "<h2>Calibration evidence</h2><p>Not included in this run. <code>safemargin validate</code> measures, over simulated surgeries with a known truth, how often the promise holds; pass its <code>validate.json</code> with <code>--calibration</code> (or <code>report.calibration</code> in the configuration) to show it here.</p>\n",
     }
     let yaml = serde_yaml_ng::to_string(p.config).unwrap_or_default();
     h += &format!("<h2>Parameters</h2><pre>{}</pre>\n</body></html>\n", escape(&yaml));

@@ -365,6 +365,13 @@ pub fn write_run(dir: &OutputDir, case: &Case, plan: &PlanResult, config: &Confi
     let json = serde_json::to_string_pretty(&report).map_err(|e| OutputError::Other { path: dir.path("report.json"), msg: e.to_string() })?;
     std::fs::write(dir.path("report.json"), json).map_err(|e| OutputError::io(dir.path("report.json"), e))?;
     let (slices, risk, thickness) = (dir.path("slices.png"), dir.path("risk.png"), dir.path("thickness.png"));
+    let calibration = match &config.report.calibration {
+        Some(p) => {
+            let text = std::fs::read_to_string(p).map_err(|e| OutputError::io(p.clone(), e))?;
+            Some(serde_json::from_str::<crate::validate::ValidateReport>(&text).map_err(|e| OutputError::Other { path: p.clone(), msg: format!("not a `safemargin validate` summary (validate.json): {e}") })?)
+        }
+        None => None,
+    };
     html::write(
         &dir.path("report.html"),
         &html::PageInputs {
@@ -380,7 +387,7 @@ pub fn write_run(dir: &OutputDir, case: &Case, plan: &PlanResult, config: &Confi
                 (&risk, "Overall positive-margin risk against the growth iteration, with the tolerance α."),
                 (&thickness, "Thickness of each margin around the tumor, by direction from the tumor centre."),
             ],
-            calibration: None,
+            calibration: calibration.as_ref(),
         },
     )?;
     Ok((all_metrics, files))
