@@ -48,9 +48,10 @@ impl ValidateOptions {
         Self { surgeries: 200, n_registrations: 1000, alphas: vec![0.1, 0.05, 0.01, 0.001], out_of_sample: 10, swab: SwabOptions::default(), seed: 1 }
     }
 
-    /// A reduced run (minutes): 40 surgeries, Nr 300, α ∈ {0.1, 0.05, 0.01}.
+    /// A reduced run (minutes): 40 surgeries, Nr 500, α ∈ {0.1, 0.05, 0.01}. (At Nr 300 the
+    /// variable margin under-grows: 10 of 40 positives at α = 0.1.)
     pub fn quick() -> Self {
-        Self { surgeries: 40, n_registrations: 300, alphas: vec![0.1, 0.05, 0.01], out_of_sample: 3, ..Self::full() }
+        Self { surgeries: 40, n_registrations: 500, alphas: vec![0.1, 0.05, 0.01], out_of_sample: 3, ..Self::full() }
     }
 }
 

@@ -107,7 +107,7 @@ fn report_html_is_self_contained_and_renders_its_figures_offline_in_chromium() {
 fn validate_keeps_the_promise_for_the_default_configuration() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("val");
-    let j: Value = serde_json::from_str(&ok(bin().args(["validate", "--quick", "--surgeries", "24", "--registrations", "200", "--alphas", "0.1,0.05", "--out-of-sample", "2", "--json", "--out"]).arg(&out))).unwrap();
+    let j: Value = serde_json::from_str(&ok(bin().args(["validate", "--quick", "--surgeries", "24", "--registrations", "500", "--alphas", "0.1,0.05", "--out-of-sample", "2", "--json", "--out"]).arg(&out))).unwrap();
     let cal = j["calibration"].as_array().unwrap();
     assert_eq!(cal.len(), 4, "2 methods × 2 α");
     for c in cal {

@@ -136,13 +136,13 @@ enum Command {
         /// registrations.csv, validate.json).
         #[arg(long, default_value = "safemargin-validate")]
         out: PathBuf,
-        /// Reduced run: 40 surgeries, Nr 300, α ∈ {0.1, 0.05, 0.01}.
+        /// Reduced run: 40 surgeries, Nr 500, α ∈ {0.1, 0.05, 0.01}.
         #[arg(long)]
         quick: bool,
         /// Simulated surgeries M (default 200, quick 40).
         #[arg(long)]
         surgeries: Option<usize>,
-        /// Nr per surgery (default 1000, quick 300).
+        /// Nr per surgery (default 1000, quick 500).
         #[arg(long)]
         registrations: Option<usize>,
         /// Comma-separated risk tolerances (default 0.1,0.05,0.01,0.001).
