@@ -12,6 +12,9 @@ use crate::ros::msgs::{decode_cdr, definitions, encode_cdr, Header, Point, Point
 
 pub const JOURNAL_TOPIC: &str = "/safemargin/swab_journal";
 
+/// Marker file inside a journal that is still re-recording an older one.
+const COPYING: &str = "COPYING";
+
 pub struct SwabJournal {
     dir: PathBuf,
     writer: BagWriter,
@@ -51,7 +54,9 @@ impl SwabJournal {
         std::fs::create_dir_all(root).map_err(|e| BagError::Io { path: root.to_path_buf(), source: e })?;
         let existing = journals(root);
         let mut rec = Recovered { frame: None, points: Vec::new(), truncated: false, from: None };
-        if let Some((_, p)) = existing.last() {
+        // A journal still marked COPYING was cut short while it re-recorded an older one
+        // (a kill right after a restart): the newest complete journal is the source.
+        if let Some((_, p)) = existing.iter().rev().find(|(_, p)| !p.join(COPYING).exists()) {
             match read_bag(p) {
                 Ok((info, msgs)) => {
                     rec.truncated = info.truncated;
@@ -70,11 +75,16 @@ impl SwabJournal {
             }
         }
         let next = existing.last().map_or(0, |(n, _)| n + 1);
-        let mut j = Self { dir: root.to_path_buf(), writer: BagWriter::create(&root.join(format!("swab_{next:06}")), &spec(), true)? };
+        let dir = root.join(format!("swab_{next:06}"));
+        let mut j = Self { dir: root.to_path_buf(), writer: BagWriter::create(&dir, &spec(), true)? };
+        let marker = dir.join(COPYING);
+        std::fs::write(&marker, b"re-recording an older journal; incomplete while this file exists\n").map_err(|e| BagError::Io { path: marker.clone(), source: e })?;
         let frame = rec.frame.clone().unwrap_or_default();
         for (s, p) in &rec.points {
             j.append(*s, &frame, p)?;
         }
+        // Every point is in the new journal (durable writes): it is now the complete one.
+        std::fs::remove_file(&marker).map_err(|e| BagError::Io { path: marker, source: e })?;
         Ok((j, rec))
     }
 
@@ -126,5 +136,30 @@ mod tests {
         let (_, rec) = SwabJournal::open(&root).unwrap();
         assert_eq!(rec.points.len(), 0);
         assert!(journals(&root).len() >= 3);
+    }
+
+    #[test]
+    fn a_kill_while_a_journal_is_re_recorded_loses_nothing() {
+        let d = tempfile::tempdir().unwrap();
+        let root = d.path().join("journal");
+        let (mut j, _) = SwabJournal::open(&root).unwrap();
+        for i in 0..50 {
+            j.append(1_000 + i, "PSM1_base", &Point3::new(i as f64, 0.0, 0.0)).unwrap();
+        }
+        std::mem::forget(j);
+        // A restart killed while copying: a newer journal with only some points, still
+        // marked COPYING.
+        let partial = root.join("swab_000001");
+        let mut w = BagWriter::create(&partial, &spec(), true).unwrap();
+        std::fs::write(partial.join(COPYING), b"x").unwrap();
+        let msg = encode_cdr(&PointStamped { header: Header { stamp: Time::from_ns(1_000), frame_id: "PSM1_base".into() }, point: Point::default() }).unwrap();
+        w.write(JOURNAL_TOPIC, 1_000, 1_000, &msg).unwrap();
+        std::mem::forget(w);
+        let (j2, rec) = SwabJournal::open(&root).unwrap();
+        assert_eq!(rec.points.len(), 50, "recovered from the complete journal, not the partial copy");
+        assert!(!j2.path().join(COPYING).exists(), "the new journal is complete");
+        drop(j2);
+        let (_, rec) = SwabJournal::open(&root).unwrap();
+        assert_eq!(rec.points.len(), 50);
     }
 }

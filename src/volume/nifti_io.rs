@@ -71,6 +71,12 @@ pub fn read(path: &Path) -> Result<LabelVolume, VolumeError> {
     let geometry = Geometry::from_affine(dims, lps).map_err(|e| nerr(path, format!("geometry: {e}")))?;
     let dtype = h.data_type().map_err(|e| nerr(path, format!("datatype: {e}")))?;
     let vol = obj.into_volume();
+    // Compressed files are only measured once inflated: the volume must hold what the
+    // header declares before it is converted (the crate panics otherwise).
+    let need = geometry.len().saturating_mul(dtype.size_of());
+    if vol.raw_data().len() < need {
+        return Err(nerr(path, format!("truncated: the volume holds {} bytes, the header declares {need}", vol.raw_data().len())));
+    }
     // Fortran-order (i fastest) array, as our storage.
     let arr = vol.into_ndarray::<f64>().map_err(|e| nerr(path, format!("data: {e}")))?;
     let n = geometry.len();
@@ -118,7 +124,13 @@ fn check_header_before_reading(path: &Path) -> Result<(), VolumeError> {
     if n > MAX_VOXELS as u64 {
         return Err(nerr(path, format!("dim {:?} exceeds the limit of {MAX_VOXELS} voxels", &h.dim[1..=nd as usize])));
     }
-    let bytes_per_voxel = (h.bitpix.max(8) as u64).div_ceil(8);
+    // The datatype decides how the volume is read; bitpix must agree with it (a mismatch
+    // made the nifti crate panic on a short volume — found by fuzzing).
+    let dtype = h.data_type().map_err(|e| nerr(path, format!("datatype: {e}")))?;
+    let bytes_per_voxel = dtype.size_of() as u64;
+    if h.bitpix as u64 != 8 * bytes_per_voxel {
+        return Err(nerr(path, format!("bitpix {} does not match datatype {dtype:?} ({} bits)", h.bitpix, 8 * bytes_per_voxel)));
+    }
     let gz = path.extension().is_some_and(|e| e.eq_ignore_ascii_case("gz"));
     if !gz {
         let len = std::fs::metadata(path).map_err(|e| VolumeError::Io { path: path.to_path_buf(), source: e })?.len();
@@ -230,5 +242,34 @@ mod tests {
         let zero = dir.path().join("zero.nii");
         std::fs::write(&zero, with_dims([4, 0, 4])).unwrap();
         assert!(read(&zero).is_err());
+    }
+
+    /// Fuzzing found a header whose bitpix (2) disagreed with its datatype (INT32): the
+    /// nifti crate then panicked on the short volume. Now a clear error.
+    #[test]
+    fn fuzz_regression_bitpix_disagreeing_with_datatype() {
+        let g = Geometry::axis_aligned([4, 3, 2], Point3::new(0.0, 0.0, 0.0), 1.0).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("ok.nii");
+        write_labelmap(&p, &g, &[1u8; 24]).unwrap();
+        let mut b = std::fs::read(&p).unwrap();
+        b[70..72].copy_from_slice(&8i16.to_le_bytes()); // datatype INT32
+        b[72..74].copy_from_slice(&2i16.to_le_bytes()); // bitpix 2
+        let bad = dir.path().join("bad.nii");
+        std::fs::write(&bad, &b).unwrap();
+        let e = read(&bad).unwrap_err().to_string();
+        assert!(e.contains("bitpix"), "{e}");
+        // Consistent INT32 header but the file holds only u8 data: truncated, not a panic.
+        b[72..74].copy_from_slice(&32i16.to_le_bytes());
+        std::fs::write(&bad, &b).unwrap();
+        let e = read(&bad).unwrap_err().to_string();
+        assert!(e.contains("truncated"), "{e}");
+        // The same through gzip (only measurable after inflating).
+        let gz = dir.path().join("bad.nii.gz");
+        let mut enc = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::fast());
+        std::io::Write::write_all(&mut enc, &b).unwrap();
+        std::fs::write(&gz, enc.finish().unwrap()).unwrap();
+        let e = read(&gz).unwrap_err().to_string();
+        assert!(e.contains("truncated") || e.contains("incompatible"), "{e}");
     }
 }
