@@ -256,6 +256,38 @@ pub fn bag_files(path: &Path) -> Result<(Vec<PathBuf>, Option<u64>), BagError> {
 
 /// Read every message of a bag in file order. A file cut short (no footer, or a torn last
 /// record) yields the messages before the damage and sets `truncated`.
+/// Largest uncompressed chunk accepted (the mcap crate reserves a chunk's declared
+/// uncompressed size up front; a corrupt size made it panic — found by fuzzing).
+pub const MAX_CHUNK_BYTES: u64 = 256 << 20;
+
+/// Walk the top-level MCAP records and refuse a chunk that declares more than
+/// [`MAX_CHUNK_BYTES`] uncompressed. Stops quietly at the first record that does not fit
+/// (damage at the end is the reader's to report).
+fn check_chunk_sizes(buf: &[u8]) -> Result<(), String> {
+    const MAGIC: &[u8] = b"\x89MCAP0\r\n";
+    if !buf.starts_with(MAGIC) {
+        return Ok(());
+    }
+    let mut pos = MAGIC.len();
+    while pos + 9 <= buf.len() {
+        let op = buf[pos];
+        let len = u64::from_le_bytes(buf[pos + 1..pos + 9].try_into().unwrap_or([0; 8]));
+        let body = pos + 9;
+        let Some(end) = usize::try_from(len).ok().and_then(|l| body.checked_add(l)).filter(|&e| e <= buf.len()) else {
+            return Ok(());
+        };
+        // Chunk: message_start_time u64, message_end_time u64, uncompressed_size u64, …
+        if op == 0x06 && end >= body + 24 {
+            let size = u64::from_le_bytes(buf[body + 16..body + 24].try_into().unwrap_or([0; 8]));
+            if size > MAX_CHUNK_BYTES {
+                return Err(format!("a chunk at byte {pos} declares {size} bytes uncompressed (limit {MAX_CHUNK_BYTES})"));
+            }
+        }
+        pos = end;
+    }
+    Ok(())
+}
+
 pub fn read_bag(path: &Path) -> Result<(BagInfo, Vec<BagMessage>), BagError> {
     let (files, version) = bag_files(path)?;
     let mut messages = Vec::new();
@@ -266,6 +298,7 @@ pub fn read_bag(path: &Path) -> Result<(BagInfo, Vec<BagMessage>), BagError> {
             return Err(BagError::Invalid { path: f.clone(), msg: format!("{len} bytes exceeds the {MAX_BAG_FILE_BYTES}-byte limit") });
         }
         let buf = std::fs::read(f).map_err(|e| BagError::Io { path: f.clone(), source: e })?;
+        check_chunk_sizes(&buf).map_err(|msg| BagError::Invalid { path: f.clone(), msg })?;
         let stream = mcap::MessageStream::new_with_options(&buf, mcap::read::Options::IgnoreEndMagic.into()).map_err(|e| merr(f, e))?;
         for m in stream {
             match m {
@@ -343,6 +376,37 @@ mod tests {
             let meta = std::fs::read_to_string(bag.join("metadata.yaml")).unwrap();
             assert!(meta.contains("message_count: 50") && meta.contains("run1_0.mcap"));
         }
+    }
+
+    /// Fuzzing found a chunk whose declared uncompressed size made the mcap crate panic
+    /// (capacity overflow) while reserving it: now refused up front.
+    #[test]
+    fn fuzz_regression_absurd_chunk_size_is_an_error() {
+        let d = tempfile::tempdir().unwrap();
+        let bag = d.path().join("run1");
+        let mut w = BagWriter::create(&bag, &spec(), false).unwrap();
+        for i in 0..20u64 {
+            w.write("/a", 1000 + i, 1000 + i, &[0, 1, 0, 0, i as u8]).unwrap();
+        }
+        w.finish().unwrap();
+        let f = bag.join("run1_0.mcap");
+        let mut b = std::fs::read(&f).unwrap();
+        // Find the first chunk record (opcode 0x06) and corrupt its uncompressed_size.
+        let mut pos = 8;
+        let mut found = false;
+        while pos + 9 <= b.len() {
+            let len = u64::from_le_bytes(b[pos + 1..pos + 9].try_into().unwrap()) as usize;
+            if b[pos] == 0x06 {
+                b[pos + 9 + 16..pos + 9 + 24].copy_from_slice(&(u64::MAX - 7).to_le_bytes());
+                found = true;
+                break;
+            }
+            pos += 9 + len;
+        }
+        assert!(found, "no chunk in a compressed bag");
+        std::fs::write(&f, &b).unwrap();
+        let e = read_bag(&bag).unwrap_err().to_string();
+        assert!(e.contains("uncompressed"), "{e}");
     }
 
     #[test]
