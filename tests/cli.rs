@@ -206,7 +206,11 @@ fn plan_args(case: &Path, out: &Path) -> Vec<String> {
 }
 
 fn plan_fails(case: &Path, extra: &[&str], expect: &[&str]) {
-    let out = tmp().join(format!("out-{}", case.file_name().unwrap().to_str().unwrap()));
+    // A parent of its own: other tests write (and briefly hold partial directories) in tmp().
+    static N: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+    let parent = tmp().join(format!("fails-{}", N.fetch_add(1, std::sync::atomic::Ordering::SeqCst)));
+    std::fs::create_dir_all(&parent).unwrap();
+    let out = parent.join(format!("out-{}", case.file_name().unwrap().to_str().unwrap()));
     let mut args = plan_args(case, &out);
     // Flags given in `extra` replace the defaults.
     for flag in extra.iter().filter(|a| a.starts_with("--")) {
@@ -221,7 +225,7 @@ fn plan_fails(case: &Path, extra: &[&str], expect: &[&str]) {
         assert!(err.contains(e), "expected '{e}' in: {err}");
     }
     assert!(!out.exists(), "no output directory after a failure");
-    let partial = std::fs::read_dir(tmp()).unwrap().filter(|e| e.as_ref().unwrap().file_name().to_string_lossy().starts_with(".safemargin-partial")).count();
+    let partial = std::fs::read_dir(&parent).unwrap().filter(|e| e.as_ref().unwrap().file_name().to_string_lossy().starts_with(".safemargin-partial")).count();
     assert_eq!(partial, 0, "no partial directory left behind");
 }
 
