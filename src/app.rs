@@ -9,7 +9,7 @@ use crate::config::{Config, Preset};
 use crate::error::{ConfigError, Error, InputError, Result};
 use crate::margin::grow::risk_of_margin;
 use crate::margin::risk::wilson_upper;
-use crate::margin::{RiskModel, Roi};
+use crate::margin::Roi;
 use crate::mesh::io as mesh_io;
 use crate::phantom::{simulate_swab, SwabOptions, TumorPlacement};
 use crate::pipeline::{Case, Plan, PlanResult, Progress, RegistrationSummary, Timings};
@@ -216,7 +216,7 @@ pub fn check(run_dir: &Path, ensemble_csv: &Path, segment: &str, corners: Option
     let alpha = report.as_ref().and_then(|r| r.pointer("/config/margin/alpha")).and_then(|v| v.as_f64());
     let corners = corners.unwrap_or_else(|| report.as_ref().and_then(|r| r.pointer("/config/margin/corners")).and_then(|v| v.as_bool()).unwrap_or(false));
     let ens = Ensemble::read_csv(ensemble_csv)?;
-    let model = RiskModel::new(ens.true_from_displayed(false), sp[0] * sp[0] / 12.0);
+    let model = crate::pipeline::risk_model(&ens, false, sp[0]);
     let roi = Roi::from_grid(g, tumor.data, vec![0; margin.data.len()], 0.0);
     let (hits, n) = risk_of_margin(&roi, &model, &margin.data, corners)?;
     Ok(CheckSummary {

@@ -120,14 +120,10 @@ fn write_f64(dir: &Path, name: &str, values: &[f64]) -> Result<()> {
     Ok(())
 }
 
+/// The 4×4 matrix of a transform, row-major.
 fn iso16(t: &crate::math::Iso3) -> [f64; 16] {
-    let m = t.to_homogeneous();
     let mut out = [0.0; 16];
-    for r in 0..4 {
-        for c in 0..4 {
-            out[4 * r + c] = m[(r, c)];
-        }
-    }
+    out.copy_from_slice(t.to_homogeneous().transpose().as_slice());
     out
 }
 

@@ -226,6 +226,17 @@ pub struct Plan {
     pub truth: Option<Iso3>,
 }
 
+/// The risk model of an ensemble on a grid of `spacing_mm` (voxel quantisation h²/12 added).
+/// Wrong fits are left out when asked; if every member was a wrong fit all are kept rather
+/// than claim no risk.
+pub fn risk_model(ens: &Ensemble, exclude_wrong_fits: bool, spacing_mm: f64) -> RiskModel {
+    let mut affines = ens.true_from_displayed(exclude_wrong_fits);
+    if affines.is_empty() {
+        affines = ens.true_from_displayed(false);
+    }
+    RiskModel::new(affines, spacing_mm.powi(2) / 12.0)
+}
+
 impl Plan {
     /// The registration target for the configured metric.
     pub fn target(&self) -> Result<(Box<dyn Target>, usize)> {
@@ -296,12 +307,7 @@ impl Plan {
         let grid = &self.config.grid;
         let roi = Roi::new(&self.case.tumor, Some(&self.case.kidney), grid.spacing_mm, grid.roi_padding_mm)?;
         let exclude = self.config.margin.exclude_wrong_fits;
-        let mut affines = ens.true_from_displayed(exclude);
-        if affines.is_empty() {
-            // Every member was a wrong fit: keep them all rather than claim no risk.
-            affines = ens.true_from_displayed(false);
-        }
-        let model = RiskModel::new(affines, grid.spacing_mm.powi(2) / 12.0);
+        let model = risk_model(&ens, exclude, grid.spacing_mm);
         timings.distance_fields_s = t.elapsed().as_secs_f64();
 
         let methods: &[Method] = match self.config.margin.methods {

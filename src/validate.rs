@@ -134,21 +134,10 @@ pub fn clopper_pearson(k: usize, n: usize) -> (f64, f64) {
     (lo, hi)
 }
 
-fn affine12(t: &Iso3) -> [f64; 12] {
-    let m = t.to_homogeneous();
-    let mut a = [0.0; 12];
-    for r in 0..3 {
-        for c in 0..4 {
-            a[4 * r + c] = m[(r, c)];
-        }
-    }
-    a
-}
-
 /// Is the truth a positive margin: does a voxel of `shell` truly lie inside the tumor, when
 /// a point truly at y is displayed at `displayed_from_true` · y?
 fn truly_positive(roi: &Roi, shell: &[u32], displayed_from_true: &Iso3, corners: bool) -> bool {
-    let truth = RiskModel::new(vec![affine12(&displayed_from_true.inverse())], 0.0);
+    let truth = RiskModel::new(vec![crate::registration::ensemble::affine12(&displayed_from_true.inverse())], 0.0);
     let pts: Vec<_> = shell.iter().map(|&i| roi.geometry.world_of(i as usize)).collect();
     count_hits_brute_force(&truth, &pts, &sample_offsets(corners, roi.spacing_mm), &roi.tumor_lookup()) > 0
 }
@@ -183,7 +172,7 @@ pub fn run(config: &Config, opts: &ValidateOptions, progress: &dyn Fn(usize, usi
         plan.truth = Some(truth_image_from_robot);
         let nominal = plan.register(target.as_ref())?;
         let ens = plan.ensemble(target.as_ref(), &nominal, &())?;
-        let model = RiskModel::new(ens.true_from_displayed(cfg.margin.exclude_wrong_fits), grid.spacing_mm.powi(2) / 12.0);
+        let model = crate::pipeline::risk_model(&ens, cfg.margin.exclude_wrong_fits, grid.spacing_mm);
         // Displayed position of a point truly at y: nominal · truth⁻¹ · y.
         let displayed_from_true = nominal.image_from_robot * truth_image_from_robot.inverse();
         let (mu, _, inv) = model.precision_at(&c);
@@ -221,7 +210,7 @@ pub fn run(config: &Config, opts: &ValidateOptions, progress: &dyn Fn(usize, usi
         for k in 0..opts.out_of_sample {
             plan.config.seed = cfg.seed.wrapping_add(1_000_003 * (k as u64 + 1));
             let ens = plan.ensemble(target.as_ref(), &nominal, &())?;
-            let model = RiskModel::new(ens.true_from_displayed(cfg.margin.exclude_wrong_fits), grid.spacing_mm.powi(2) / 12.0);
+            let model = crate::pipeline::risk_model(&ens, cfg.margin.exclude_wrong_fits, grid.spacing_mm);
             for (j, (_, _, m)) in margins.iter().enumerate() {
                 let (hits, n) = risk_of_margin(&roi, &model, m, corners)?;
                 risks[j].push(hits as f64 / n.max(1) as f64);

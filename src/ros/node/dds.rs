@@ -260,11 +260,12 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
         if let Some(result) = core.poll_compute() {
             let resp = match result {
                 Ok(out) => {
-                    held = Some(out.clone());
+                    tracing::info!("{}", out.response.message);
+                    let response = out.response.clone();
+                    held = Some(out);
                     matched = [usize::MAX; 6]; // publish the new result to every matched reader
                     last_match_check = Instant::now() - Duration::from_secs(10);
-                    tracing::info!("{}", out.response.message);
-                    out.response.clone()
+                    response
                 }
                 Err(e) => {
                     tracing::error!("computation failed: {e}");
