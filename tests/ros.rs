@@ -215,9 +215,12 @@ fn soak_at_1khz_with_faults_keeps_every_sample_and_flat_memory() {
     let c = &r["calls"];
     assert_eq!(c["answered"], c["calls"], "every call answered: {c}");
     assert!(c["succeeded"].as_u64().unwrap() >= 2, "{c}");
-    // Memory flat: after the first computation, later ones do not grow the node.
+    // Memory flat: after the first computation, later ones do not grow the node. The node
+    // runs with a fixed glibc mmap threshold (soak.sh), so RSS is live memory (about 40 MB
+    // here, within 1 MB from one computation to the next); the RustDDS writer-cache leak this
+    // test once found grew it by about 15 MB per computation.
     let rss: Vec<u64> = r["memory"]["rss_after_each_success_kib"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap()).collect();
     let (first, last) = (rss[0], *rss.last().unwrap());
-    assert!(last < first + 32 * 1024, "RSS grew from {first} to {last} KiB over {} computations", rss.len());
+    assert!(rss.len() >= 2 && last < first + 8 * 1024, "RSS grew from {first} to {last} KiB over {} computations: {rss:?}", rss.len());
     assert_eq!(r["final_compute"]["success"], true, "{}", r["final_compute"]);
 }

@@ -8,6 +8,9 @@ source "$(dirname "$0")/lib.sh"
 secs="${SOAK_SECONDS:-20}"
 # A plan from files (the built-in phantom written out), so there are files to remove.
 "$bin/safemargin" phantom --out "$work/case" --seed 1 >/dev/null
+# The node runs with a fixed mmap threshold: blocks above 64 KiB go back to the system when
+# freed, so RSS after a computation is live memory, not what glibc keeps cached from the peak.
+export GLIBC_TUNABLES=glibc.malloc.mmap_threshold=65536
 pid=$(node n -p gate_topic:=/console/coag -p n_registrations:=200 -p risk_tolerance:=0.1 -p swab.max_points:=1500 \
   -p plan.segmentation:="$work/case/phantom.seg.nrrd" -p plan.initial_guess:="$work/case/initial_guess.json")
 rss() { awk '/VmRSS/ {print $2}' "/proc/$pid/status"; }
