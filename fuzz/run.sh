@@ -8,7 +8,7 @@
 # Seeds come from our own writers and the shipped bag (examples/fuzz_seeds.rs) into
 # fuzz/corpus/<target>/ (ignored by git, grown by the runs). Crashes land in
 # fuzz/artifacts/<target>/ and fail the script; each becomes a regression test in
-# tests/fuzz_regressions.rs. Prints the executions per target.
+# the module that parses it (see fuzz/regressions/README.md). Prints the executions per target.
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 secs="${1:-60}"

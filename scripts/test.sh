@@ -10,6 +10,5 @@ cd "$(dirname "$0")/.."
 ./scripts/setup-chromium.sh
 ./scripts/supply-chain.sh
 cargo test --release
-# Fuzz smoke: every parser target for 5 s (the documented run: fuzz/run.sh 20). The bag
-# target is left out until its open crash is fixed (fuzz/regressions/bag-open-crash-*).
-./fuzz/run.sh 5 nrrd seg_nrrd nifti stl swab_csv transform_json config_yaml node_params cdr
+# Fuzz smoke: every parser target for 5 s (the documented run: fuzz/run.sh 60).
+./fuzz/run.sh 5

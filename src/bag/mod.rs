@@ -288,6 +288,68 @@ fn check_chunk_sizes(buf: &[u8]) -> Result<(), String> {
     Ok(())
 }
 
+/// The messages of one MCAP file, in file order, up to the first error (returned beside
+/// them). mcap's own `MessageStream` does not limit the length of records inside a chunk,
+/// and a corrupt one made it reserve 3.7·10¹⁸ bytes and abort (found by fuzzing); this
+/// drives mcap's sans-io `LinearReader` with a record length limit of [`MAX_CHUNK_BYTES`]
+/// instead, and keeps the channel table itself. Like `MessageStream` with `IgnoreEndMagic`,
+/// it ends at the data end record.
+fn read_mcap_messages(buf: &[u8]) -> (Vec<BagMessage>, Option<String>) {
+    use mcap::records::Record;
+    use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOptions};
+    let limit = usize::try_from(MAX_CHUNK_BYTES).unwrap_or(usize::MAX);
+    let mut reader = LinearReader::new_with_options(LinearReaderOptions::default().with_record_length_limit(limit).with_skip_end_magic(true));
+    let mut schemas: HashMap<u16, String> = HashMap::new();
+    let mut channels: HashMap<u16, (String, String)> = HashMap::new();
+    let mut out = Vec::new();
+    let mut rest = buf;
+    while let Some(event) = reader.next_event() {
+        let (opcode, data) = match event {
+            Ok(LinearReadEvent::ReadRequest(need)) => {
+                let n = need.min(rest.len());
+                reader.insert(n).copy_from_slice(&rest[..n]);
+                reader.notify_read(n);
+                rest = &rest[n..];
+                continue;
+            }
+            Ok(LinearReadEvent::Record { opcode, data }) => (opcode, data),
+            Err(e) => return (out, Some(e.to_string())),
+        };
+        match mcap::parse_record(opcode, data) {
+            Ok(Record::Schema { header, .. }) => {
+                if header.id == 0 {
+                    return (out, Some("a schema record with id 0".into()));
+                }
+                schemas.insert(header.id, header.name);
+            }
+            Ok(Record::Channel(c)) => {
+                let type_name = match c.schema_id {
+                    0 => String::new(),
+                    id => match schemas.get(&id) {
+                        Some(name) => name.clone(),
+                        None => return (out, Some(format!("channel {} ({}) names unknown schema {id}", c.id, c.topic))),
+                    },
+                };
+                channels.insert(c.id, (c.topic, type_name));
+            }
+            Ok(Record::Message { header, data }) => match channels.get(&header.channel_id) {
+                Some((topic, type_name)) => out.push(BagMessage {
+                    topic: topic.clone(),
+                    type_name: type_name.clone(),
+                    log_time_ns: header.log_time,
+                    publish_time_ns: header.publish_time,
+                    data: data.into_owned(),
+                }),
+                None => return (out, Some(format!("a message on unknown channel {}", header.channel_id))),
+            },
+            Ok(Record::DataEnd(_)) => break,
+            Ok(_) => {}
+            Err(e) => return (out, Some(e.to_string())),
+        }
+    }
+    (out, None)
+}
+
 pub fn read_bag(path: &Path) -> Result<(BagInfo, Vec<BagMessage>), BagError> {
     let (files, version) = bag_files(path)?;
     let mut messages = Vec::new();
@@ -299,26 +361,15 @@ pub fn read_bag(path: &Path) -> Result<(BagInfo, Vec<BagMessage>), BagError> {
         }
         let buf = std::fs::read(f).map_err(|e| BagError::Io { path: f.clone(), source: e })?;
         check_chunk_sizes(&buf).map_err(|msg| BagError::Invalid { path: f.clone(), msg })?;
-        let stream = mcap::MessageStream::new_with_options(&buf, mcap::read::Options::IgnoreEndMagic.into()).map_err(|e| merr(f, e))?;
-        for m in stream {
-            match m {
-                Ok(m) => messages.push(BagMessage {
-                    topic: m.channel.topic.clone(),
-                    type_name: m.channel.schema.as_ref().map(|s| s.name.clone()).unwrap_or_default(),
-                    log_time_ns: m.log_time,
-                    publish_time_ns: m.publish_time,
-                    data: m.data.into_owned(),
-                }),
-                Err(e) => {
-                    // Damage at the end (a crash mid-write) keeps what came before; damage
-                    // with a footer present is an error.
-                    if buf.ends_with(mcap::MAGIC) {
-                        return Err(merr(f, e));
-                    }
-                    truncated = true;
-                    break;
-                }
+        let (mut msgs, err) = read_mcap_messages(&buf);
+        messages.append(&mut msgs);
+        if let Some(e) = err {
+            // Damage at the end (a crash mid-write) keeps what came before; damage with a
+            // footer present is an error.
+            if buf.ends_with(mcap::MAGIC) {
+                return Err(merr(f, e));
             }
+            truncated = true;
         }
         if !buf.ends_with(mcap::MAGIC) {
             truncated = true;
@@ -380,6 +431,24 @@ mod tests {
 
     /// Fuzzing found a chunk whose declared uncompressed size made the mcap crate panic
     /// (capacity overflow) while reserving it: now refused up front.
+    #[test]
+    fn fuzz_regression_absurd_record_inside_a_compressed_chunk_is_an_error() {
+        // Found by `fuzz/run.sh` (bag): a zstd chunk whose first record declares a length of
+        // 3.7·10¹⁸ bytes; mcap's MessageStream reserved it and aborted the process.
+        let buf = include_bytes!("../../fuzz/regressions/bag-open-crash-082305");
+        let (msgs, err) = read_mcap_messages(buf);
+        let err = err.expect("an error after the messages before the damage");
+        assert!(err.contains("exceeds limit"), "{err}");
+        eprintln!("{} messages before: {err}", msgs.len());
+        let d = tempfile::tempdir().unwrap();
+        std::fs::write(d.path().join("x_0.mcap"), buf).unwrap();
+        // The file ends in the magic (a footer is present), so the damage is an error naming
+        // the file, not a truncated bag.
+        assert!(msgs.len() > 100);
+        let e = read_bag(d.path()).unwrap_err().to_string();
+        assert!(e.contains("x_0.mcap") && e.contains("exceeds limit"), "{e}");
+    }
+
     #[test]
     fn fuzz_regression_absurd_chunk_size_is_an_error() {
         let d = tempfile::tempdir().unwrap();
