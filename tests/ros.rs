@@ -97,6 +97,36 @@ fn sigkill_mid_swab_then_restart_keeps_every_accepted_point() {
     assert_eq!(r["status_after_restart"]["points"].as_u64().unwrap(), journaled);
 }
 
+/// SIGKILL at seeded random points, repeated, during the swab, right after a restart and
+/// during computations (`tests/ros/kill_repeat.sh`).
+#[test]
+fn repeated_sigkill_during_swab_and_compute_loses_no_accepted_point() {
+    let r = scenario("kill_repeat");
+    let restarts = r["restarts"].as_array().unwrap();
+    assert_eq!(restarts.len(), 8, "{restarts:?}");
+    let get = |x: &Value, k: &str| x[k].as_u64().unwrap_or_else(|| panic!("{k} in {x}"));
+    for (i, x) in restarts.iter().enumerate() {
+        // The new node resumed exactly the newest complete journal, and reports it.
+        assert_eq!(get(x, "resumed"), get(x, "journaled"), "restart {i}: {x}");
+        assert!(get(x, "status_points") >= get(x, "resumed"), "restart {i}: {x}");
+        // Everything the previous node reported as accepted was in the journal at the kill.
+        if i > 0 {
+            assert!(get(&restarts[i - 1], "status_points") <= get(x, "journaled"), "points lost between restarts {} and {i}: {:?} then {x}", i - 1, restarts[i - 1]);
+        }
+    }
+    let swab: Vec<u64> = restarts.iter().filter(|x| x["when"] == "swab").map(|x| get(x, "journaled")).collect();
+    assert!(swab.windows(2).filter(|w| w[1] > w[0]).count() >= 3, "the kills were not mid-swab: {swab:?}");
+    for x in restarts.iter().filter(|x| x["when"] == "compute") {
+        assert_eq!(x["killed_computing"], true, "killed outside its computation: {x}");
+    }
+    let last = get(restarts.last().unwrap(), "status_points");
+    let fin = r["final_journaled"].as_u64().unwrap();
+    assert_eq!(fin, last);
+    let c = &r["final_compute"];
+    assert_eq!(c["success"], true, "{c}");
+    assert!(c["message"].as_str().unwrap().contains(&format!("from {fin} swab points")), "{c}");
+}
+
 #[test]
 fn unreadable_plan_files_are_reported_and_the_node_keeps_serving() {
     let r = scenario("bad_plan");

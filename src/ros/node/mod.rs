@@ -267,6 +267,7 @@ impl NodeCore {
         let progress = self.progress.clone();
         self.job_nr = nr;
         self.state = "computing";
+        tracing::info!("computing ({methods:?}) from {n} swab points, Nr {nr}, alpha {alpha}");
         self.job = Some(std::thread::spawn(move || {
             std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| compute(&base, points, alpha, nr, methods, seed, &frame, &image_frame, stamp_ns, progress)))
                 .unwrap_or_else(|_| Err("internal error during the computation".into()))
