@@ -386,3 +386,45 @@ fn plan_accepts_a_nifti_labelmap_a_separate_tumor_file_and_an_stl_surface() {
     let err = fails(&["plan", "--out", out.to_str().unwrap(), "--segmentation", nii.to_str().unwrap(), "--kidney-segment", "1", "--tumor-segment", "7", "--swab", &c("swab.csv"), "--guess", &c("initial_guess.json")]);
     assert!(err.contains("label 7") && err.contains("label 2"), "{err}");
 }
+
+/// SIGKILL at seeded random points of `demo --overwrite`, repeated: the output directory is
+/// always a whole run (the previous one or the new one), never half-written or missing.
+#[test]
+fn sigkill_during_a_run_never_leaves_a_half_written_output() {
+    let parent = tempfile::tempdir().unwrap();
+    let out = parent.path().join("run");
+    let args = |o: &Path| -> Vec<String> { ["demo", "--nr", "400", "--overwrite", "--out", o.to_str().unwrap()].map(String::from).to_vec() };
+    let whole = |dir: &Path| -> Vec<String> {
+        let mut v: Vec<String> = std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+        v.sort();
+        v
+    };
+    ok(&args(&out).iter().map(String::as_str).collect::<Vec<_>>());
+    let files = whole(&out);
+    assert!(files.len() >= 10 && files.contains(&"report.json".to_string()), "{files:?}");
+    let mut state = 0x5eed_u64;
+    let mut finished = 0;
+    for k in 0..6 {
+        state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        let delay_ms = 200 + (state >> 33) % 4500;
+        let mut child = bin().args(args(&out)).stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).spawn().unwrap();
+        std::thread::sleep(std::time::Duration::from_millis(delay_ms));
+        let _ = child.kill(); // SIGKILL
+        if child.wait().unwrap().success() {
+            finished += 1;
+        }
+        assert!(out.is_dir(), "kill {k} at {delay_ms} ms left no output directory");
+        assert_eq!(whole(&out), files, "kill {k} at {delay_ms} ms left a different file set");
+        let r = report(&out);
+        assert_eq!(r["margins"].as_array().map(Vec::len), Some(2), "kill {k}: report.json {r}");
+        assert_eq!(r["registration"]["members"].as_u64(), Some(400));
+    }
+    assert!(finished < 6, "every run finished before its kill; the kills tested nothing");
+    // A fresh target killed mid-run does not appear at all.
+    let fresh = parent.path().join("fresh");
+    let mut child = bin().args(args(&fresh)).stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).spawn().unwrap();
+    std::thread::sleep(std::time::Duration::from_millis(1500));
+    let _ = child.kill();
+    let _ = child.wait();
+    assert!(!fresh.exists(), "a run killed at 1.5 s left its output directory");
+}

@@ -42,6 +42,12 @@ impl OutputDir {
                 let _ = std::fs::remove_dir_all(&tmp_path);
                 return Err(OutputError::Other { path: self.target.clone(), msg: "output directory appeared while running".into() });
             }
+            // Swap in one step where the kernel can: at every instant `target` is the old run
+            // or the new one, even under SIGKILL. The old run then sits at the hidden path.
+            if exchange(&tmp_path, &self.target).is_ok() {
+                let _ = std::fs::remove_dir_all(&tmp_path);
+                return Ok(self.target);
+            }
             let old = tmp_path.with_extension("old");
             std::fs::rename(&self.target, &old).map_err(|e| OutputError::io(&self.target, e))?;
             if let Err(e) = std::fs::rename(&tmp_path, &self.target) {
@@ -55,6 +61,18 @@ impl OutputDir {
         }
         Ok(self.target)
     }
+}
+
+/// Atomically exchange two paths (Linux `renameat2(RENAME_EXCHANGE)`).
+#[cfg(target_os = "linux")]
+fn exchange(a: &Path, b: &Path) -> std::io::Result<()> {
+    use rustix::fs::{renameat_with, RenameFlags, CWD};
+    renameat_with(CWD, a, CWD, b, RenameFlags::EXCHANGE).map_err(std::io::Error::from)
+}
+
+#[cfg(not(target_os = "linux"))]
+fn exchange(_: &Path, _: &Path) -> std::io::Result<()> {
+    Err(std::io::ErrorKind::Unsupported.into())
 }
 
 #[cfg(test)]
@@ -81,6 +99,8 @@ mod tests {
         std::fs::write(d.path("b.txt"), "z").unwrap();
         d.commit().unwrap();
         assert!(target.join("b.txt").exists() && !target.join("a.txt").exists());
+        let left: Vec<_> = std::fs::read_dir(base.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
+        assert_eq!(left, vec![std::ffi::OsString::from("run")], "the replaced run is removed");
     }
 
     #[test]

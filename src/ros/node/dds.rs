@@ -85,7 +85,9 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
     tracing::info!("node {}/{} on domain {}, service mapping {:?}", opts.namespace.trim_end_matches('/'), opts.node_name, domain_id(), mapping);
 
     // Subscriptions.
-    let cp_topic = node.create_topic(&name(&r(&p.measured_cp_topic))?, MessageTypeName::new("geometry_msgs", "PoseStamped"), &reliable(false, 100)).map_err(|e| format!("{e:?}"))?;
+    // A reader history of 1 s at 1 kHz: the loop may be starved for a moment while a
+    // computation keeps every core busy, and KeepLast overwrites what was not yet taken.
+    let cp_topic = node.create_topic(&name(&r(&p.measured_cp_topic))?, MessageTypeName::new("geometry_msgs", "PoseStamped"), &reliable(false, 1000)).map_err(|e| format!("{e:?}"))?;
     let cp_sub = node.create_subscription::<PoseStamped>(&cp_topic, None).map_err(|e| format!("{e:?}"))?;
     let gate_sub = if p.gate_topic.is_empty() {
         None
