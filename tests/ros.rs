@@ -228,6 +228,10 @@ fn bag_record_captures_a_played_bag_completely() {
 #[test]
 fn soak_at_1khz_with_faults_keeps_every_sample_and_flat_memory() {
     let r = scenario("soak");
+    // The figures the README quotes (shown with --nocapture).
+    for k in ["played", "injected", "calls", "memory", "status"] {
+        eprintln!("soak {k}: {}", r[k]);
+    }
     let played = &r["played"];
     let poses = played["poses"].as_u64().unwrap();
     let secs = played["seconds"].as_f64().unwrap();
@@ -244,13 +248,19 @@ fn soak_at_1khz_with_faults_keeps_every_sample_and_flat_memory() {
     assert_eq!(r["alive"], 1);
     let c = &r["calls"];
     assert_eq!(c["answered"], c["calls"], "every call answered: {c}");
-    assert!(c["succeeded"].as_u64().unwrap() >= 2, "{c}");
-    // Memory flat: after the first computation, later ones do not grow the node. The node
-    // runs with a fixed glibc mmap threshold (soak.sh), so RSS is live memory (about 40 MB
-    // here, within 1 MB from one computation to the next); the RustDDS writer-cache leak this
-    // test once found grew it by about 15 MB per computation.
-    let rss: Vec<u64> = r["memory"]["rss_after_each_success_kib"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap()).collect();
-    let (first, last) = (rss[0], *rss.last().unwrap());
-    assert!(rss.len() >= 2 && last < first + 8 * 1024, "RSS grew from {first} to {last} KiB over {} computations: {rss:?}", rss.len());
+    assert!(c["succeeded"].as_u64().unwrap() >= 3, "{c}");
+    // Memory flat: the node runs with a fixed glibc mmap threshold (soak.sh), so RSS is live
+    // memory (about 40 MB). The least-squares slope of RSS over the computations must stay
+    // under 512 KiB per computation: the RustDDS writer-cache leak this test once found added
+    // about 15 MB per computation, and any kept copy of a result (its meshes alone are
+    // megabytes) would exceed it. Measured: within ±1 MB over the CI run; over the 600 s run
+    // 39.8 → 53.3 MB over 169 computations (80 KiB each; about what each new DDS participant
+    // — every CLI call here is one — costs the node without any computation, README).
+    let rss: Vec<f64> = r["memory"]["rss_after_each_success_kib"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+    assert!(rss.len() >= 3, "too few computations to judge memory: {rss:?}");
+    let n = rss.len() as f64;
+    let (mx, my) = ((n - 1.0) / 2.0, rss.iter().sum::<f64>() / n);
+    let slope = rss.iter().enumerate().map(|(i, y)| (i as f64 - mx) * (y - my)).sum::<f64>() / (0..rss.len()).map(|i| (i as f64 - mx).powi(2)).sum::<f64>();
+    assert!(slope < 512.0, "RSS grows by {slope:.0} KiB per computation: {rss:?}");
     assert_eq!(r["final_compute"]["success"], true, "{}", r["final_compute"]);
 }
