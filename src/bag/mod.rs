@@ -435,7 +435,7 @@ mod tests {
     fn fuzz_regression_absurd_record_inside_a_compressed_chunk_is_an_error() {
         // Found by `fuzz/run.sh` (bag): a zstd chunk whose first record declares a length of
         // 3.7·10¹⁸ bytes; mcap's MessageStream reserved it and aborted the process.
-        let buf = include_bytes!("../../fuzz/regressions/bag-open-crash-082305");
+        let buf = include_bytes!("../../fuzz/regressions/bag-fixed-082305");
         let (msgs, err) = read_mcap_messages(buf);
         let err = err.expect("an error after the messages before the damage");
         assert!(err.contains("exceeds limit"), "{err}");
