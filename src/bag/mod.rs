@@ -254,8 +254,6 @@ pub fn bag_files(path: &Path) -> Result<(Vec<PathBuf>, Option<u64>), BagError> {
     Ok((files, version))
 }
 
-/// Read every message of a bag in file order. A file cut short (no footer, or a torn last
-/// record) yields the messages before the damage and sets `truncated`.
 /// Largest uncompressed chunk accepted (the mcap crate reserves a chunk's declared
 /// uncompressed size up front; a corrupt size made it panic — found by fuzzing).
 pub const MAX_CHUNK_BYTES: u64 = 256 << 20;
@@ -350,6 +348,8 @@ fn read_mcap_messages(buf: &[u8]) -> (Vec<BagMessage>, Option<String>) {
     (out, None)
 }
 
+/// Read every message of a bag in file order. A file cut short (no footer, or a torn last
+/// record) yields the messages before the damage and sets `truncated`.
 pub fn read_bag(path: &Path) -> Result<(BagInfo, Vec<BagMessage>), BagError> {
     let (files, version) = bag_files(path)?;
     let mut messages = Vec::new();
@@ -429,8 +429,6 @@ mod tests {
         }
     }
 
-    /// Fuzzing found a chunk whose declared uncompressed size made the mcap crate panic
-    /// (capacity overflow) while reserving it: now refused up front.
     #[test]
     fn fuzz_regression_absurd_record_inside_a_compressed_chunk_is_an_error() {
         // Found by `fuzz/run.sh` (bag): a zstd chunk whose first record declares a length of
@@ -439,7 +437,6 @@ mod tests {
         let (msgs, err) = read_mcap_messages(buf);
         let err = err.expect("an error after the messages before the damage");
         assert!(err.contains("exceeds limit"), "{err}");
-        eprintln!("{} messages before: {err}", msgs.len());
         let d = tempfile::tempdir().unwrap();
         std::fs::write(d.path().join("x_0.mcap"), buf).unwrap();
         // The file ends in the magic (a footer is present), so the damage is an error naming
@@ -449,6 +446,8 @@ mod tests {
         assert!(e.contains("x_0.mcap") && e.contains("exceeds limit"), "{e}");
     }
 
+    /// Fuzzing found a chunk whose declared uncompressed size made the mcap crate panic
+    /// (capacity overflow) while reserving it: now refused up front.
     #[test]
     fn fuzz_regression_absurd_chunk_size_is_an_error() {
         let d = tempfile::tempdir().unwrap();

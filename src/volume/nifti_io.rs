@@ -50,14 +50,19 @@ fn ras_lps_flip() -> Matrix4 {
     Matrix4::from_diagonal(&nalgebra::Vector4::new(-1.0, -1.0, 1.0, 1.0))
 }
 
+/// The nifti crate's error as ours: I/O errors keep their kind.
+fn nifti_err(path: &Path, e: nifti::NiftiError) -> VolumeError {
+    match e {
+        nifti::NiftiError::Io(io) => VolumeError::Io { path: path.to_path_buf(), source: io },
+        other => nerr(path, other.to_string()),
+    }
+}
+
 /// Read a NIfTI labelmap (integer types; float types only if every value is a non-negative
 /// integer).
 pub fn read(path: &Path) -> Result<LabelVolume, VolumeError> {
     check_header_before_reading(path)?;
-    let obj = ReaderOptions::new().read_file(path).map_err(|e| match e {
-        nifti::NiftiError::Io(io) => VolumeError::Io { path: path.to_path_buf(), source: io },
-        other => nerr(path, other.to_string()),
-    })?;
+    let obj = ReaderOptions::new().read_file(path).map_err(|e| nifti_err(path, e))?;
     let h = obj.header().clone();
     let dim = h.dim().map_err(|e| nerr(path, format!("dim: {e}")))?.to_vec();
     if dim.len() < 3 || dim.len() > 4 || (dim.len() == 4 && dim[3] != 1) {
@@ -106,10 +111,7 @@ pub fn read(path: &Path) -> Result<LabelVolume, VolumeError> {
 /// voxel limit or (uncompressed files) a file too short for the data its header declares:
 /// a 348-byte header may not make the reader allocate gigabytes.
 fn check_header_before_reading(path: &Path) -> Result<(), VolumeError> {
-    let h = NiftiHeader::from_file(path).map_err(|e| match e {
-        nifti::NiftiError::Io(io) => VolumeError::Io { path: path.to_path_buf(), source: io },
-        other => nerr(path, other.to_string()),
-    })?;
+    let h = NiftiHeader::from_file(path).map_err(|e| nifti_err(path, e))?;
     let nd = h.dim[0];
     if !(1..=7).contains(&nd) {
         return Err(nerr(path, format!("dim[0] = {nd}: must be 1..7")));

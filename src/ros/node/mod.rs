@@ -54,7 +54,6 @@ pub fn load_plan(p: &NodeParams, base_dir: Option<&Path>) -> crate::Result<PlanB
 }
 
 /// Everything one computation publishes.
-#[derive(Clone)]
 pub struct ComputeOutputs {
     pub response: ComputeMarginResponse,
     pub margin_mesh: Marker,
