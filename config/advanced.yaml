@@ -12,7 +12,8 @@ registration:
     max_iterations: 60
     tol_rotation_rad: 0.0001   # converged when an update rotates less than this ...
     tol_translation_mm: 0.001  # ... and translates less than this,
-    tol_rmse_relative: 0.00001 # or when the RMSE changes by less than this fraction
+    tol_rmse_relative: null    # or when the RMSE changes by less than this fraction (null: 1e-4 for
+                               # point_to_plane, 1e-5 for point_to_point, which crawls)
     max_correspondence_mm: null  # ignore correspondences farther than this (null: keep all)
   nominal:
     start_rotations_deg: [10.0, 20.0]  # multi-start offsets about each axis, both signs

@@ -156,6 +156,8 @@ pub fn export_peers(config: Config, real_kidney: Option<(&Path, &str)>, dir: &Pa
     let target_xyzn: Vec<f64> = surface.vertices.iter().zip(&normals).flat_map(|(p, n)| [p.x, p.y, p.z, n.x, n.y, n.z]).collect();
     let mut icp_p2plane = plan.config.registration.icp;
     icp_p2plane.metric = crate::registration::icp::IcpMetric::PointToPlane;
+    // The peers get the tolerance as a number.
+    icp_p2plane.tol_rmse_relative = Some(icp_p2plane.rmse_tolerance());
     let mesh = MeshTarget::new(surface)?;
     let time = |t: &dyn crate::registration::target::Target| -> Result<(f64, f64, Vec<f64>)> {
         let t0 = Instant::now();
@@ -165,7 +167,7 @@ pub fn export_peers(config: Config, real_kidney: Option<(&Path, &str)>, dir: &Pa
         Ok((rate, iters, e.members.iter().flat_map(|m| iso16(&m.error)).collect()))
     };
     let (exact_rate, exact_it, exact_e) = time(&mesh)?;
-    let grid = GridTarget::around(surface, &swab_image, plan.ensemble_reach_mm(&swab_image), grid_mm)?;
+    let grid = GridTarget::around(surface, &swab_image, plan.ensemble_reach_mm(&swab_image), grid_mm, &mesh)?;
     let (grid_rate, grid_it, grid_e) = time(&grid)?;
     let s = swab_image.len();
     let files = vec![

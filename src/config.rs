@@ -264,8 +264,8 @@ impl Config {
         if icp.max_iterations == 0 || icp.max_iterations > 10_000 {
             return Err(ConfigError::field("registration.icp.max_iterations", icp.max_iterations, "must be in [1, 10000]"));
         }
-        if !(icp.tol_rotation_rad > 0.0 && icp.tol_translation_mm > 0.0 && icp.tol_rmse_relative >= 0.0) {
-            return Err(ConfigError::field("registration.icp.tol_*", format!("{} rad, {} mm", icp.tol_rotation_rad, icp.tol_translation_mm), "tolerances must be positive"));
+        if !(icp.tol_rotation_rad > 0.0 && icp.tol_translation_mm > 0.0 && icp.tol_rmse_relative.is_none_or(|t| t >= 0.0 && t.is_finite())) {
+            return Err(ConfigError::field("registration.icp.tol_*", format!("{} rad, {} mm, relative {:?}", icp.tol_rotation_rad, icp.tol_translation_mm, icp.tol_rmse_relative), "tolerances must be positive"));
         }
         if let Some(d) = icp.max_correspondence_mm {
             if !(d > 0.0) {

@@ -273,16 +273,16 @@ impl Plan {
     pub fn ensemble(&self, target: &dyn Target, nominal: &Nominal, progress: &dyn Progress) -> Result<Ensemble> {
         let swab_image: Vec<Point3> = self.swab_robot.iter().map(|p| nominal.image_from_robot * p).collect();
         let grid = match (self.config.registration.icp.metric, self.config.registration.ensemble_grid_mm) {
-            (IcpMetric::PointToPlane, Some(h)) => Some(crate::registration::grid::GridTarget::around(&self.case.surface, &swab_image, self.ensemble_reach_mm(&swab_image), h)?),
+            (IcpMetric::PointToPlane, Some(h)) => Some(crate::registration::grid::GridTarget::around(&self.case.surface, &swab_image, self.ensemble_reach_mm(&swab_image), h, target)?),
             _ => None,
-        };
-        let target: &dyn Target = match &grid {
-            Some(g) => g,
-            None => target,
         };
         progress.phase("ensemble", self.config.ensemble.n_registrations as u64);
         let tick = || progress.tick();
-        let e = ensemble::run(&swab_image, target, &self.config.ensemble, &self.config.registration.icp, nominal.fit.rmse_mm, self.config.seed, true, Some(&tick))?;
+        let (opts, icp, seed) = (&self.config.ensemble, &self.config.registration.icp, self.config.seed);
+        let e = match &grid {
+            Some(g) => ensemble::run(&swab_image, g, opts, icp, nominal.fit.rmse_mm, seed, true, Some(&tick))?,
+            None => ensemble::run(&swab_image, target, opts, icp, nominal.fit.rmse_mm, seed, true, Some(&tick))?,
+        };
         progress.done();
         Ok(e)
     }

@@ -101,11 +101,11 @@ pub fn member_start(i: usize, swab_image: &[Point3], center: &Point3, opts: &Ens
 }
 
 #[allow(clippy::too_many_arguments)]
-fn run_member(
+fn run_member<T: Target + ?Sized>(
     i: usize,
     swab_image: &[Point3],
     center: &Point3,
-    target: &dyn Target,
+    target: &T,
     opts: &EnsembleOptions,
     icp_opts: &IcpOptions,
     seed: u64,
@@ -128,9 +128,9 @@ fn run_member(
 /// registration. `nominal_rmse_mm` sets the wrong-fit threshold. `progress` is called once
 /// per finished member. `parallel = false` runs the serial twin.
 #[allow(clippy::too_many_arguments)]
-pub fn run(
+pub fn run<T: Target + ?Sized>(
     swab_image: &[Point3],
-    target: &dyn Target,
+    target: &T,
     opts: &EnsembleOptions,
     icp_opts: &IcpOptions,
     nominal_rmse_mm: f64,

@@ -6,10 +6,12 @@
 //! exact closest point on it. Points outside the grid fall back to the exact BVH query. The
 //! difference to the exact search is measured in the tests.
 
+use rayon::prelude::*;
+
 use crate::error::RegistrationError;
 use crate::math::{Point3, Vector3};
 use crate::mesh::TriMesh;
-use crate::registration::target::{MeshTarget, Target};
+use crate::registration::target::Target;
 
 const NONE: u32 = u32::MAX;
 
@@ -57,7 +59,177 @@ pub fn closest_on_triangle(p: &Point3, a: &Point3, b: &Point3, c: &Point3) -> Po
     a + ab * v + ac * w
 }
 
-pub struct GridTarget {
+/// The 13 neighbours visited before a node in raster order (x fastest), as (di, dj, dk).
+fn half_neighbourhood() -> Vec<(i64, i64, i64)> {
+    let mut half = Vec::new();
+    for dk in -1i64..=1 {
+        for dj in -1i64..=1 {
+            for di in -1i64..=1 {
+                if (dk, dj, di) < (0, 0, 0) {
+                    half.push((di, dj, dk));
+                }
+            }
+        }
+    }
+    half
+}
+
+/// Each node's nearest triangle (index, or NONE): exact for the nodes within 1.5 cells of a
+/// triangle, then two raster sweeps offering every node the triangles of its 13 visited
+/// neighbours. The seeding runs in parallel over z-slabs (each slab sees the triangles in
+/// index order, as the serial loop did); a sweep skips a triangle it has already tried for
+/// the node (it would lose again, or tie with itself). Bit for bit the serial
+/// [`tests::nearest_triangles_reference`], which a test checks.
+fn nearest_triangles(tris: &[[Point3; 3]], lo: Point3, h_mm: f64, dims: [usize; 3]) -> Vec<u32> {
+    let n = dims[0] * dims[1] * dims[2];
+    let slice = dims[0] * dims[1];
+    let centre = |i: usize, j: usize, k: usize| Point3::new(lo.x + i as f64 * h_mm, lo.y + j as f64 * h_mm, lo.z + k as f64 * h_mm);
+    // Each triangle's node box (grown by 1.5 cells, clamped to the grid), if it meets the grid.
+    let boxes: Vec<Option<([usize; 3], [usize; 3])>> = tris
+        .par_iter()
+        .map(|[a, b, c]| {
+            let mut clo = [0usize; 3];
+            let mut chi = [0usize; 3];
+            for ax in 0..3 {
+                let mn = a[ax].min(b[ax]).min(c[ax]) - 1.5 * h_mm;
+                let mx = a[ax].max(b[ax]).max(c[ax]) + 1.5 * h_mm;
+                let l = ((mn - lo[ax]) / h_mm).ceil();
+                let u = ((mx - lo[ax]) / h_mm).floor();
+                if u < 0.0 || l > (dims[ax] - 1) as f64 || l > u {
+                    return None;
+                }
+                clo[ax] = l.max(0.0) as usize;
+                chi[ax] = (u.min((dims[ax] - 1) as f64)) as usize;
+            }
+            Some((clo, chi))
+        })
+        .collect();
+    let mut best = vec![f64::INFINITY; n];
+    let mut cell_tri = vec![NONE; n];
+    let slab = dims[2].div_ceil(64).max(1);
+    best.par_chunks_mut(slab * slice).zip(cell_tri.par_chunks_mut(slab * slice)).enumerate().for_each(|(c, (best, cell_tri))| {
+        let (k0, k1) = (c * slab, ((c + 1) * slab).min(dims[2]));
+        for (t, bx) in boxes.iter().enumerate() {
+            let Some((clo, chi)) = bx else { continue };
+            if chi[2] < k0 || clo[2] >= k1 {
+                continue;
+            }
+            let [a, b, cc] = &tris[t];
+            for k in clo[2].max(k0)..=chi[2].min(k1 - 1) {
+                for j in clo[1]..=chi[1] {
+                    for i in clo[0]..=chi[0] {
+                        let p = centre(i, j, k);
+                        let d = (closest_on_triangle(&p, a, b, cc) - p).norm_squared();
+                        let idx = i + dims[0] * (j + dims[1] * (k - k0));
+                        if d < best[idx] {
+                            best[idx] = d;
+                            cell_tri[idx] = t as u32;
+                        }
+                    }
+                }
+            }
+        }
+    });
+    sweep(tris, &centre, dims, best, cell_tri)
+}
+
+/// The two raster sweeps of [`nearest_triangles`], as a wavefront over z-slices: slice k's row
+/// j reads only slice k∓1's rows j−1..j+1 and its own earlier rows, so once those rows are
+/// done it sees exactly what the serial sweep would. Slices go round-robin to the threads
+/// (rayon's count); a thread waits for the rows it needs (atomic row counters, no unsafe).
+fn sweep(tris: &[[Point3; 3]], centre: &(dyn Fn(usize, usize, usize) -> Point3 + Sync), dims: [usize; 3], best: Vec<f64>, cell_tri: Vec<u32>) -> Vec<u32> {
+    use std::sync::atomic::{AtomicU32, AtomicU64, AtomicUsize, Ordering::{Acquire, Relaxed, Release}};
+    let half = half_neighbourhood();
+    let (nx, ny, nz) = (dims[0] as i64, dims[1] as i64, dims[2] as i64);
+    let best: Vec<AtomicU64> = best.into_iter().map(|d| AtomicU64::new(d.to_bits())).collect();
+    let cell_tri: Vec<AtomicU32> = cell_tri.into_iter().map(AtomicU32::new).collect();
+    // Each triangle's bounding sphere: |p − c| − r bounds its distance from below, so a
+    // triangle whose bound is not below the best squared distance cannot win (nor would the
+    // exact test, which needs d < best): skipped, same result.
+    let spheres: Vec<(Point3, f64)> = tris
+        .par_iter()
+        .map(|[a, b, c]| {
+            let m = Point3::from((a.coords + b.coords + c.coords) / 3.0);
+            (m, (a - m).norm().max((b - m).norm()).max((c - m).norm()) * (1.0 + 1e-12))
+        })
+        .collect();
+    let visit = |i: usize, j: usize, k: usize, s: i64| {
+        let idx = i + dims[0] * (j + dims[1] * k);
+        let p = centre(i, j, k);
+        let mut tried = [NONE; 13];
+        let mut n_tried = 0;
+        let mut own = cell_tri[idx].load(Relaxed);
+        let mut own_d = f64::from_bits(best[idx].load(Relaxed));
+        for &(di, dj, dk) in &half {
+            let (ni, nj, nk) = (i as i64 + di * s, j as i64 + dj * s, k as i64 + dk * s);
+            if ni < 0 || nj < 0 || nk < 0 || ni >= nx || nj >= ny || nk >= nz {
+                continue;
+            }
+            let t = cell_tri[(ni + nx * (nj + ny * nk)) as usize].load(Relaxed);
+            if t == NONE || t == own || tried[..n_tried].contains(&t) {
+                continue;
+            }
+            tried[n_tried] = t;
+            n_tried += 1;
+            let (m, r) = &spheres[t as usize];
+            let lb = (p - m).norm() - r;
+            if lb > 0.0 && lb * lb >= own_d {
+                continue;
+            }
+            let [a, b, c] = &tris[t as usize];
+            let d = (closest_on_triangle(&p, a, b, c) - p).norm_squared();
+            if d < own_d {
+                own_d = d;
+                own = t;
+            }
+        }
+        best[idx].store(own_d.to_bits(), Relaxed);
+        cell_tri[idx].store(own, Relaxed);
+    };
+    let threads = rayon::current_num_threads().clamp(1, dims[2]);
+    for forward in [true, false] {
+        // rows[k]: rows of slice k finished in this pass.
+        let rows: Vec<AtomicUsize> = (0..dims[2]).map(|_| AtomicUsize::new(0)).collect();
+        let run = |first: usize| {
+            let ks: Vec<usize> = if forward { (first..dims[2]).step_by(threads).collect() } else { (0..dims[2]).rev().skip(first).step_by(threads).collect() };
+            for k in ks {
+                let prev = if forward { k.checked_sub(1) } else { (k + 1 < dims[2]).then_some(k + 1) };
+                for r in 0..dims[1] {
+                    if let Some(pk) = prev {
+                        // Rows j−1..j+1 of the previous slice (in this pass's order: r + 2 rows).
+                        let need = (r + 2).min(dims[1]);
+                        let mut spins = 0u32;
+                        while rows[pk].load(Acquire) < need {
+                            spins += 1;
+                            if spins < 64 { std::hint::spin_loop() } else { std::thread::yield_now() }
+                        }
+                    }
+                    let j = if forward { r } else { dims[1] - 1 - r };
+                    if forward {
+                        for i in 0..dims[0] {
+                            visit(i, j, k, 1);
+                        }
+                    } else {
+                        for i in (0..dims[0]).rev() {
+                            visit(i, j, k, -1);
+                        }
+                    }
+                    rows[k].store(r + 1, Release);
+                }
+            }
+        };
+        std::thread::scope(|sc| {
+            for first in 1..threads {
+                let run = &run;
+                sc.spawn(move || run(first));
+            }
+            run(0);
+        });
+    }
+    cell_tri.into_iter().map(AtomicU32::into_inner).collect()
+}
+
+pub struct GridTarget<'a> {
     origin: Point3,
     h: f64,
     inv_h: f64,
@@ -65,14 +237,19 @@ pub struct GridTarget {
     /// Per node: signed distance to the surface (mm, positive outside) and the outward
     /// unit normal of the distance field, as [d, nx, ny, nz].
     field: Vec<[f32; 4]>,
-    fallback: MeshTarget,
+    /// The exact search, for points outside the grid.
+    fallback: &'a dyn Target,
     n_vertices: usize,
 }
 
-impl GridTarget {
-    /// Grid of cell size `h_mm` over `[lo, hi]` (image mm).
-    pub fn new(mesh: &TriMesh, lo: Point3, hi: Point3, h_mm: f64) -> Result<Self, RegistrationError> {
-        let fallback = MeshTarget::new(mesh)?;
+impl<'a> GridTarget<'a> {
+    /// Grid of cell size `h_mm` over `[lo, hi]` (image mm); `exact` (the mesh's exact search)
+    /// answers outside it.
+    pub fn new(mesh: &TriMesh, lo: Point3, hi: Point3, h_mm: f64, exact: &'a dyn Target) -> Result<Self, RegistrationError> {
+        if mesh.is_empty() {
+            return Err(RegistrationError::EmptyTarget);
+        }
+        let fallback = exact;
         let tris: Vec<[Point3; 3]> = (0..mesh.triangles.len()).map(|t| mesh.triangle(t)).collect();
         let normals: Vec<Vector3> = (0..mesh.triangles.len())
             .map(|t| {
@@ -89,6 +266,119 @@ impl GridTarget {
         if n > 64_000_000 {
             return Err(RegistrationError::EmptyTarget);
         }
+        let cell_tri = nearest_triangles(&tris, lo, h_mm, dims);
+        let centre = |i: usize, j: usize, k: usize| Point3::new(lo.x + i as f64 * h_mm, lo.y + j as f64 * h_mm, lo.z + k as f64 * h_mm);
+        // Signed distance and normal at every node from its nearest triangle.
+        let field: Vec<[f32; 4]> = (0..n)
+            .into_par_iter()
+            .map(|idx| {
+                let t = cell_tri[idx];
+                if t == NONE {
+                    return [f32::NAN; 4];
+                }
+                let i = idx % dims[0];
+                let j = (idx / dims[0]) % dims[1];
+                let k = idx / (dims[0] * dims[1]);
+                let p = centre(i, j, k);
+                let [a, b, c] = &tris[t as usize];
+                let q = closest_on_triangle(&p, a, b, c);
+                let v = p - q;
+                let d = v.norm();
+                let nt = normals[t as usize];
+                let sign = if v.dot(&nt) >= 0.0 { 1.0 } else { -1.0 };
+                let n = if d > 1e-3 * h_mm { v / d * sign } else { nt };
+                [(sign * d) as f32, n.x as f32, n.y as f32, n.z as f32]
+            })
+            .collect();
+        Ok(Self { origin: lo, h: h_mm, inv_h: 1.0 / h_mm, dims, field, fallback, n_vertices: mesh.vertices.len() })
+    }
+
+    /// Grid covering the swab (image frame) grown by `reach_mm` on every side.
+    pub fn around(mesh: &TriMesh, points: &[Point3], reach_mm: f64, h_mm: f64, exact: &'a dyn Target) -> Result<Self, RegistrationError> {
+        let mut lo = Point3::new(f64::MAX, f64::MAX, f64::MAX);
+        let mut hi = Point3::new(f64::MIN, f64::MIN, f64::MIN);
+        for p in points {
+            for a in 0..3 {
+                lo[a] = lo[a].min(p[a] - reach_mm);
+                hi[a] = hi[a].max(p[a] + reach_mm);
+            }
+        }
+        if points.is_empty() {
+            return Err(RegistrationError::TooFewPoints { got: 0, need: 1 });
+        }
+        Self::new(mesh, lo, hi, h_mm, exact)
+    }
+
+    pub fn cells(&self) -> usize {
+        self.field.len()
+    }
+
+    pub fn cell_mm(&self) -> f64 {
+        self.h
+    }
+}
+
+impl Target for GridTarget<'_> {
+    /// Trilinear interpolation of the signed distance d and normal n at p: the surface point
+    /// is p − d·n (exact for a plane; curvature error ~ h²/(8R), microns at 1 mm cells).
+    #[inline]
+    fn closest(&self, p: &Point3) -> (Point3, Vector3) {
+        let fx = (p.x - self.origin.x) * self.inv_h;
+        let fy = (p.y - self.origin.y) * self.inv_h;
+        let fz = (p.z - self.origin.z) * self.inv_h;
+        if fx >= 0.0 && fy >= 0.0 && fz >= 0.0 {
+            let (i, j, k) = (fx as usize, fy as usize, fz as usize);
+            if i + 1 < self.dims[0] && j + 1 < self.dims[1] && k + 1 < self.dims[2] {
+                let (u, v, w) = ((fx - i as f64) as f32, (fy - j as f64) as f32, (fz - k as f64) as f32);
+                let nx = self.dims[0];
+                let nxy = nx * self.dims[1];
+                let base = i + nx * j + nxy * k;
+                // f32 throughout (the field is f32; a weight error of 1e-7 is 1e-6 mm at 10 mm
+                // from the surface). A node without a triangle is NaN, and NaN survives any
+                // weight (0·NaN = NaN): one check after the sum.
+                let (u1, v1, w1) = (1.0 - u, 1.0 - v, 1.0 - w);
+                let mut acc = [0.0f32; 4];
+                for (off, wt) in [
+                    (0, u1 * v1 * w1),
+                    (1, u * v1 * w1),
+                    (nx, u1 * v * w1),
+                    (nx + 1, u * v * w1),
+                    (nxy, u1 * v1 * w),
+                    (nxy + 1, u * v1 * w),
+                    (nxy + nx, u1 * v * w),
+                    (nxy + nx + 1, u * v * w),
+                ] {
+                    let f = &self.field[base + off];
+                    for c in 0..4 {
+                        acc[c] += wt * f[c];
+                    }
+                }
+                if !acc[0].is_nan() {
+                    let n = Vector3::new(acc[1] as f64, acc[2] as f64, acc[3] as f64);
+                    let l = n.norm();
+                    if l > 1e-9 {
+                        let n = n / l;
+                        return (p - n * acc[0] as f64, n);
+                    }
+                }
+            }
+        }
+        self.fallback.closest(p)
+    }
+    fn size(&self) -> usize {
+        self.n_vertices
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::registration::target::MeshTarget;
+    use rand::{Rng, SeedableRng};
+
+    /// The serial construction the fast [`nearest_triangles`] must reproduce bit for bit.
+    pub(super) fn nearest_triangles_reference(tris: &[[Point3; 3]], lo: Point3, h_mm: f64, dims: [usize; 3]) -> Vec<u32> {
+        let n = dims[0] * dims[1] * dims[2];
         let lin = |i: usize, j: usize, k: usize| i + dims[0] * (j + dims[1] * k);
         let centre = |i: usize, j: usize, k: usize| Point3::new(lo.x + i as f64 * h_mm, lo.y + j as f64 * h_mm, lo.z + k as f64 * h_mm);
         let mut best = vec![f64::INFINITY; n];
@@ -166,112 +456,30 @@ impl GridTarget {
                 }
             }
         }
-        // Signed distance and normal at every node from its nearest triangle.
-        let field: Vec<[f32; 4]> = (0..n)
-            .map(|idx| {
-                let t = cell_tri[idx];
-                if t == NONE {
-                    return [f32::NAN; 4];
-                }
-                let i = idx % dims[0];
-                let j = (idx / dims[0]) % dims[1];
-                let k = idx / (dims[0] * dims[1]);
-                let p = centre(i, j, k);
-                let [a, b, c] = &tris[t as usize];
-                let q = closest_on_triangle(&p, a, b, c);
-                let v = p - q;
-                let d = v.norm();
-                let nt = normals[t as usize];
-                let sign = if v.dot(&nt) >= 0.0 { 1.0 } else { -1.0 };
-                let n = if d > 1e-3 * h_mm { v / d * sign } else { nt };
-                [(sign * d) as f32, n.x as f32, n.y as f32, n.z as f32]
-            })
-            .collect();
-        Ok(Self { origin: lo, h: h_mm, inv_h: 1.0 / h_mm, dims, field, fallback, n_vertices: mesh.vertices.len() })
+        cell_tri
     }
 
-    /// Grid covering the swab (image frame) grown by `reach_mm` on every side.
-    pub fn around(mesh: &TriMesh, points: &[Point3], reach_mm: f64, h_mm: f64) -> Result<Self, RegistrationError> {
-        let mut lo = Point3::new(f64::MAX, f64::MAX, f64::MAX);
-        let mut hi = Point3::new(f64::MIN, f64::MIN, f64::MIN);
-        for p in points {
-            for a in 0..3 {
-                lo[a] = lo[a].min(p[a] - reach_mm);
-                hi[a] = hi[a].max(p[a] + reach_mm);
+    #[test]
+    fn parallel_nearest_triangles_equal_the_serial_reference() {
+        let c = crate::phantom::procedural_kidney(&crate::phantom::TumorPlacement::default(), 1).unwrap();
+        let organ = crate::volume::Mask { geometry: c.kidney.geometry.clone(), data: c.kidney.data.iter().zip(&c.tumor.data).map(|(&k, &t)| k | t).collect() };
+        let mesh = crate::mesh::extract_surface(&organ, 10);
+        let tris: Vec<[Point3; 3]> = (0..mesh.triangles.len()).map(|t| mesh.triangle(t)).collect();
+        // A box around part of the kidney (some triangles outside it), two cell sizes.
+        let mid = Point3::from(mesh.vertices.iter().fold(Vector3::zeros(), |a, v| a + v.coords) / mesh.vertices.len() as f64);
+        for h in [1.0, 2.3] {
+            let dims = [31, 27, 40];
+            let lo = mid - Vector3::new(10.0, 12.0, 5.0);
+            let slow = nearest_triangles_reference(&tris, lo, h, dims);
+            assert!(slow.iter().filter(|&&t| t != NONE).count() > 1000);
+            // The wavefront on 1, 2 and 3 threads (3 > this machine's cores: threads wait).
+            for threads in [1, 2, 3] {
+                let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+                let fast = pool.install(|| nearest_triangles(&tris, lo, h, dims));
+                assert_eq!(fast, slow, "cell {h} mm, {threads} threads");
             }
         }
-        if points.is_empty() {
-            return Err(RegistrationError::TooFewPoints { got: 0, need: 1 });
-        }
-        Self::new(mesh, lo, hi, h_mm)
     }
-
-    pub fn cells(&self) -> usize {
-        self.field.len()
-    }
-
-    pub fn cell_mm(&self) -> f64 {
-        self.h
-    }
-}
-
-impl Target for GridTarget {
-    /// Trilinear interpolation of the signed distance d and normal n at p: the surface point
-    /// is p − d·n (exact for a plane; curvature error ~ h²/(8R), microns at 1 mm cells).
-    #[inline]
-    fn closest(&self, p: &Point3) -> (Point3, Vector3) {
-        let fx = (p.x - self.origin.x) * self.inv_h;
-        let fy = (p.y - self.origin.y) * self.inv_h;
-        let fz = (p.z - self.origin.z) * self.inv_h;
-        if fx >= 0.0 && fy >= 0.0 && fz >= 0.0 {
-            let (i, j, k) = (fx as usize, fy as usize, fz as usize);
-            if i + 1 < self.dims[0] && j + 1 < self.dims[1] && k + 1 < self.dims[2] {
-                let (u, v, w) = (fx - i as f64, fy - j as f64, fz - k as f64);
-                let nx = self.dims[0];
-                let nxy = nx * self.dims[1];
-                let base = i + nx * j + nxy * k;
-                let mut acc = [0.0f64; 4];
-                let mut ok = true;
-                for (off, wt) in [
-                    (0, (1.0 - u) * (1.0 - v) * (1.0 - w)),
-                    (1, u * (1.0 - v) * (1.0 - w)),
-                    (nx, (1.0 - u) * v * (1.0 - w)),
-                    (nx + 1, u * v * (1.0 - w)),
-                    (nxy, (1.0 - u) * (1.0 - v) * w),
-                    (nxy + 1, u * (1.0 - v) * w),
-                    (nxy + nx, (1.0 - u) * v * w),
-                    (nxy + nx + 1, u * v * w),
-                ] {
-                    let f = &self.field[base + off];
-                    if f[0].is_nan() {
-                        ok = false;
-                        break;
-                    }
-                    for c in 0..4 {
-                        acc[c] += wt * f[c] as f64;
-                    }
-                }
-                if ok {
-                    let n = Vector3::new(acc[1], acc[2], acc[3]);
-                    let l = n.norm();
-                    if l > 1e-9 {
-                        let n = n / l;
-                        return (p - n * acc[0], n);
-                    }
-                }
-            }
-        }
-        self.fallback.closest(p)
-    }
-    fn size(&self) -> usize {
-        self.n_vertices
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use rand::{Rng, SeedableRng};
 
     #[test]
     fn closest_on_triangle_matches_parry() {
@@ -295,7 +503,7 @@ mod tests {
         let exact = MeshTarget::new(&mesh).unwrap();
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
         let sample = mesh.sample_surface(3000, |_| true, &mut rng);
-        let grid = GridTarget::around(&mesh, &sample, 20.0, 1.0).unwrap();
+        let grid = GridTarget::around(&mesh, &sample, 20.0, 1.0, &exact).unwrap();
         let mut near = Vec::new();
         let mut far = Vec::new();
         for s in &sample {
@@ -320,6 +528,7 @@ mod tests {
 #[cfg(test)]
 mod ensemble_tests {
     use super::*;
+    use crate::registration::target::MeshTarget;
     use crate::registration::{ensemble, EnsembleOptions, IcpOptions};
 
     #[test]
@@ -330,7 +539,7 @@ mod ensemble_tests {
         let swab = crate::phantom::simulate_swab(&mesh, &crate::phantom::SwabOptions::default(), 1).unwrap();
         let img: Vec<Point3> = swab.points_robot.iter().map(|p| swab.robot_from_image.inverse() * p).collect();
         let exact = MeshTarget::new(&mesh).unwrap();
-        let grid = GridTarget::around(&mesh, &img, 25.0, 1.0).unwrap();
+        let grid = GridTarget::around(&mesh, &img, 25.0, 1.0, &exact).unwrap();
         let nm: usize = 64;
         let opts = EnsembleOptions { n_registrations: nm, ..Default::default() };
         let icp = IcpOptions::default();
@@ -345,7 +554,7 @@ mod ensemble_tests {
         let diff = rms(&|i| (a.members[i].error * at - b.members[i].error * at).norm());
         let spread = rms(&|i| (a.members[i].error * at - at).norm());
         // ICP's own stopping noise: the exact search with a 100× tighter RMSE tolerance.
-        let tight = IcpOptions { tol_rmse_relative: icp.tol_rmse_relative / 100.0, max_iterations: 200, ..icp };
+        let tight = IcpOptions { tol_rmse_relative: Some(icp.rmse_tolerance() / 100.0), max_iterations: 200, ..icp };
         let a2 = ensemble::run(&img, &exact, &opts, &tight, 1.0, 7, true, None).unwrap();
         let b2 = ensemble::run(&img, &grid, &opts, &tight, 1.0, 7, true, None).unwrap();
         let stop_noise = rms(&|i| (a.members[i].error * at - a2.members[i].error * at).norm());

@@ -6,7 +6,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::RegistrationError;
 use crate::math::{Iso3, Matrix3, Point3, UnitQuat, Vector3};
-use crate::registration::target::Target;
+use crate::registration::target::{Target, NO_HINT};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -36,8 +36,9 @@ pub struct IcpOptions {
     /// ... and translates less than this (mm).
     pub tol_translation_mm: f64,
     /// ... or when the RMSE changes by less than this fraction between iterations
-    /// (point-to-plane slides tangentially in steps of ~0.01 mm that never vanish).
-    pub tol_rmse_relative: f64,
+    /// (point-to-plane slides tangentially in steps of ~0.01 mm that never vanish). `None`:
+    /// the metric's default, [`IcpOptions::rmse_tolerance`].
+    pub tol_rmse_relative: Option<f64>,
     /// Correspondences farther than this are ignored (`None`: keep all).
     pub max_correspondence_mm: Option<f64>,
 }
@@ -49,9 +50,23 @@ impl Default for IcpOptions {
             max_iterations: 60,
             tol_rotation_rad: 1e-4,
             tol_translation_mm: 1e-3,
-            tol_rmse_relative: 1e-5,
+            tol_rmse_relative: None,
             max_correspondence_mm: None,
         }
+    }
+}
+
+impl IcpOptions {
+    /// The relative RMSE change that stops ICP: as set, or 1e-4 for point-to-plane (it
+    /// converges in a few Gauss–Newton steps; 1e-5 only adds tangential sliding: 7.4 instead
+    /// of 4.6 iterations, 1.8 % of members running to the iteration cap, the same spread to
+    /// 0.1 %, members 0.03 mm apart, see README) and 1e-5 for point-to-point (it crawls:
+    /// at 1e-4 it stops early, 5 % wider).
+    pub fn rmse_tolerance(&self) -> f64 {
+        self.tol_rmse_relative.unwrap_or(match self.metric {
+            IcpMetric::PointToPlane => 1e-4,
+            IcpMetric::PointToPoint => 1e-5,
+        })
     }
 }
 
@@ -94,23 +109,29 @@ fn rotation_from_cross_covariance(h: &Matrix3) -> Option<UnitQuat> {
     Some(UnitQuat::from_matrix(&r))
 }
 
-/// Run ICP from `init` (`target_from_source`).
-pub fn icp(source: &[Point3], target: &dyn Target, init: &Iso3, opts: &IcpOptions) -> Result<IcpResult, RegistrationError> {
+/// Run ICP from `init` (`target_from_source`). Generic over the target so that a concrete
+/// target (the ensemble's grid) is called without dynamic dispatch; `dyn Target` works too.
+pub fn icp<T: Target + ?Sized>(source: &[Point3], target: &T, init: &Iso3, opts: &IcpOptions) -> Result<IcpResult, RegistrationError> {
     let mut t = *init;
     let mut moved = vec![Point3::origin(); source.len()];
     let mut matched = vec![Point3::origin(); source.len()];
     let mut normals = vec![Vector3::zeros(); source.len()];
+    let mut hints = vec![NO_HINT; source.len()];
     let mut rmse = f64::INFINITY;
     let mut prev_rmse;
     let mut inliers = 0;
     let max_d2 = opts.max_correspondence_mm.map_or(f64::INFINITY, |d| d * d);
+    let tol_rmse = opts.rmse_tolerance();
     for it in 1..=opts.max_iterations {
         // Correspondences (the dominant cost).
         let mut sse = 0.0;
         inliers = 0;
-        for p in source {
-            let x = t * p;
-            let (q, n) = target.closest(&x);
+        // The rotation as a matrix once per iteration: 9 multiply-adds per point, not a
+        // quaternion rotation.
+        let (rm, tv) = (t.rotation.to_rotation_matrix().into_inner(), t.translation.vector);
+        for (p, hint) in source.iter().zip(&mut hints) {
+            let x = Point3::from(rm * p.coords + tv);
+            let (q, n) = target.closest_hinted(&x, hint);
             let d2 = (x - q).norm_squared();
             sse += d2;
             if d2 <= max_d2 {
@@ -122,7 +143,7 @@ pub fn icp(source: &[Point3], target: &dyn Target, init: &Iso3, opts: &IcpOption
         }
         prev_rmse = rmse;
         rmse = (sse / source.len() as f64).sqrt();
-        if (prev_rmse - rmse).abs() <= opts.tol_rmse_relative * rmse {
+        if (prev_rmse - rmse).abs() <= tol_rmse * rmse {
             return Ok(IcpResult { transform: t, rmse_mm: rmse, iterations: it, converged: true, inliers });
         }
         if inliers < 6 {

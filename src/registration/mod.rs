@@ -146,6 +146,42 @@ mod tests {
         assert!(matches!(e, RegistrationError::TooFewPoints { got: 5, .. }), "{e}");
     }
 
+    /// The exact target without its warm start: only `closest`, so ICP's hinted calls fall
+    /// back to the unbounded search.
+    struct Cold<'a>(&'a MeshTarget);
+    impl Target for Cold<'_> {
+        fn closest(&self, p: &Point3) -> (Point3, crate::math::Vector3) {
+            self.0.closest(p)
+        }
+        fn size(&self) -> usize {
+            self.0.size()
+        }
+    }
+
+    #[test]
+    fn warm_started_exact_search_gives_the_cold_search_ensemble_bit_for_bit() {
+        let s = surface();
+        let swab = simulate_swab(s, &SwabOptions::default(), 3).unwrap();
+        let truth = swab.robot_from_image.inverse();
+        let img: Vec<Point3> = swab.points_robot.iter().map(|p| truth * p).collect();
+        let target = MeshTarget::new(s).unwrap();
+        let opts = EnsembleOptions { n_registrations: 48, ..Default::default() };
+        let icp_opts = IcpOptions::default();
+        let warm = ensemble::run(&img, &target, &opts, &icp_opts, 1.0, 5, true, None).unwrap();
+        let cold = ensemble::run(&img, &Cold(&target), &opts, &icp_opts, 1.0, 5, true, None).unwrap();
+        assert_eq!(warm, cold);
+        // Single queries too, from far off the surface to on it, with a stale hint.
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(8);
+        use rand::{Rng, SeedableRng};
+        let mut hint = target::NO_HINT;
+        for p in img.iter().take(200) {
+            for scale in [0.0, 0.3, 2.0, 12.0] {
+                let q = p + crate::math::Vector3::new(rng.random::<f64>() - 0.5, rng.random::<f64>() - 0.5, rng.random::<f64>() - 0.5) * scale;
+                assert_eq!(target.closest_hinted(&q, &mut hint), target.closest(&q), "at {q:?}");
+            }
+        }
+    }
+
     #[test]
     fn serial_and_parallel_ensembles_agree_bit_for_bit_and_csv_round_trips() {
         let s = surface();

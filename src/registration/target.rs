@@ -12,9 +12,19 @@ use crate::mesh::TriMesh;
 /// A surface to register to: closest point and the surface normal there.
 pub trait Target: Sync {
     fn closest(&self, p: &Point3) -> (Point3, Vector3);
+    /// The same answer as [`Target::closest`], possibly faster given `hint`: a per-point
+    /// state that ICP keeps between iterations (start with [`NO_HINT`]).
+    #[inline]
+    fn closest_hinted(&self, p: &Point3, hint: &mut u32) -> (Point3, Vector3) {
+        let _ = hint;
+        self.closest(p)
+    }
     /// Number of target points (vertices kept, or mesh vertices).
     fn size(&self) -> usize;
 }
+
+/// The initial [`Target::closest_hinted`] state: nothing known.
+pub const NO_HINT: u32 = u32::MAX;
 
 /// Point cloud target (surface vertices with their normals) in a k-d tree.
 pub struct PointTarget {
@@ -79,10 +89,50 @@ impl MeshTarget {
     }
 }
 
+impl MeshTarget {
+    /// parry's closest-point search (the same traversal and leaf test as
+    /// `project_local_point_and_get_feature`) restricted to costs below `max_dist`.
+    #[inline]
+    fn closest_within(&self, p: &Point3, max_dist: f64) -> Option<(u32, Point3)> {
+        use parry3d_f64::query::PointQuery;
+        self.mesh
+            .bvh()
+            .find_best(
+                max_dist,
+                |node: &parry3d_f64::partitioning::BvhNode, _| node.aabb().distance_to_local_point(p, true),
+                |tri, _| {
+                    let proj = self.mesh.triangle(tri).project_local_point_and_get_feature(p).0.point;
+                    Some(((proj - p).norm(), proj))
+                },
+            )
+            .map(|(tri, (_, q))| (tri, q))
+    }
+}
+
 impl Target for MeshTarget {
     #[inline]
     fn closest(&self, p: &Point3) -> (Point3, Vector3) {
         let (tri, (proj, _)) = CompositeShapeRef(&self.mesh).project_local_point_and_get_feature(p);
+        (proj.point, self.normals[tri as usize])
+    }
+
+    /// Warm start: the distance to the hinted triangle (last iteration's answer) bounds the
+    /// search, so the BVH skips everything farther. Same result as the unbounded search: its
+    /// depth-first order does not depend on the bound, every node holding a triangle at the
+    /// true distance d is still entered (the bound is above d), and what the bound prunes
+    /// costs more than d and could never win, nor tie (a test compares them bit for bit).
+    #[inline]
+    fn closest_hinted(&self, p: &Point3, hint: &mut u32) -> (Point3, Vector3) {
+        use parry3d_f64::query::PointQuery;
+        if (*hint as usize) < self.mesh.num_triangles() {
+            let d = (self.mesh.triangle(*hint).project_local_point_and_get_feature(p).0.point - p).norm();
+            if let Some((t, q)) = self.closest_within(p, d * (1.0 + 1e-9) + 1e-12) {
+                *hint = t;
+                return (q, self.normals[t as usize]);
+            }
+        }
+        let (tri, (proj, _)) = CompositeShapeRef(&self.mesh).project_local_point_and_get_feature(p);
+        *hint = tri;
         (proj.point, self.normals[tri as usize])
     }
     fn size(&self) -> usize {
