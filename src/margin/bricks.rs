@@ -9,7 +9,8 @@
 
 //!
 //! The bound only skips voxels that cannot hit, so whether a member hits is exact; which
-//! hitting voxel it reports is the first in brick order (deterministic, thread-independent).
+//! hitting voxel it reports is the first in the search order: bricks the member moves towards
+//! the tumor first (deterministic, thread-independent).
 
 use std::collections::HashMap;
 
@@ -28,6 +29,8 @@ struct Brick {
     min_d: f64,
     centre: Point3,
     radius: f64,
+    /// Unit direction from the focus (the tumor's centre) to the brick.
+    outward: Vector3,
     dirty: bool,
 }
 
@@ -58,6 +61,7 @@ pub struct Bricks {
     /// Non-empty bricks by (min distance, key), rebuilt by [`Bricks::refresh`].
     order: Vec<usize>,
     len: usize,
+    focus: Point3,
 }
 
 /// The ‖L − I‖₂ of every member (spectral norm of its linear part minus identity).
@@ -79,9 +83,10 @@ pub fn displacement_bounds(affines: &[[f64; 12]], lin: &[f64], centre: &Point3, 
 }
 
 impl Bricks {
-    pub fn new(spacing_mm: f64) -> Self {
+    /// Bricks for a grid of `spacing_mm`; `focus` (the tumor's centre) orients the search.
+    pub fn new(spacing_mm: f64, focus: Point3) -> Self {
         let voxels_per_brick = ((BRICK_MM / spacing_mm).round() as usize).max(2);
-        Self { voxels_per_brick, slots: Vec::new(), by_key: HashMap::new(), order: Vec::new(), len: 0 }
+        Self { voxels_per_brick, slots: Vec::new(), by_key: HashMap::new(), order: Vec::new(), len: 0, focus }
     }
 
     pub fn len(&self) -> usize {
@@ -103,7 +108,7 @@ impl Bricks {
         let slot = match self.by_key.get(&key) {
             Some(&s) => s,
             None => {
-                self.slots.push(Brick { key, items: Vec::new(), pos: Vec::new(), cells: Vec::new(), min_d: f64::INFINITY, centre: p, radius: 0.0, dirty: true });
+                self.slots.push(Brick { key, items: Vec::new(), pos: Vec::new(), cells: Vec::new(), min_d: f64::INFINITY, centre: p, radius: 0.0, outward: Vector3::zeros(), dirty: true });
                 self.by_key.insert(key, self.slots.len() - 1);
                 self.slots.len() - 1
             }
@@ -142,6 +147,7 @@ impl Bricks {
 
     /// Re-sort changed bricks, recompute their cells and bounds, and the brick order.
     pub fn refresh(&mut self) {
+        let focus = self.focus;
         for b in self.slots.iter_mut().filter(|b| b.dirty) {
             let mut perm: Vec<usize> = (0..b.items.len()).collect();
             perm.sort_unstable_by(|&x, &y| {
@@ -163,11 +169,17 @@ impl Bricks {
             b.cells.sort_unstable_by(|x, y| x.min_d.total_cmp(&y.min_d).then(x.start.cmp(&y.start)));
             b.min_d = b.cells.first().map_or(f64::INFINITY, |c| c.min_d);
             (b.centre, b.radius) = ball_of(&b.pos);
+            b.outward = (b.centre - focus).try_normalize(1e-12).unwrap_or_else(Vector3::zeros);
             b.dirty = false;
         }
         let mut order: Vec<usize> = (0..self.slots.len()).filter(|&s| !self.slots[s].items.is_empty()).collect();
         order.sort_unstable_by(|&x, &y| self.slots[x].min_d.total_cmp(&self.slots[y].min_d).then(self.slots[x].key.cmp(&self.slots[y].key)));
         self.order = order;
+    }
+
+    /// The smallest voxel distance to the tumor (infinite when empty).
+    pub fn min_d(&self) -> f64 {
+        self.order.first().map_or(f64::INFINITY, |&s| self.slots[s].min_d)
     }
 
     /// Radius of a ball around `centre` containing every voxel.
@@ -244,32 +256,41 @@ impl HitTest<'_> {
         })
     }
 
-    /// Visit, in order, every voxel that may land inside the tumor under `a` (bricks by
-    /// nearest voxel, cells by nearest voxel, voxels by distance then index) until `visit`
-    /// returns true; returns that voxel. `reach` bounds the member's displacement anywhere
-    /// (+ slack); `lin` is ‖L − I‖₂. [`Bricks::refresh`] must have run since the last change.
+    /// Visit every voxel that may land inside the tumor under `a` until `visit` returns true;
+    /// returns that voxel. Two passes over the bricks (by nearest voxel): first those the
+    /// member moves towards the tumor (where its hits are), then the rest; within a brick,
+    /// cells by nearest voxel, voxels by distance then index. The order only decides which
+    /// hit is found first; every brick is visited unless a hit stops the search. `reach`
+    /// bounds the member's displacement anywhere (+ slack); `lin` is ‖L − I‖₂.
+    /// [`Bricks::refresh`] must have run since the last change.
     fn search(&self, bricks: &Bricks, a: &[f64; 12], reach: f64, lin: f64, mut visit: impl FnMut(f64, u32) -> bool) -> Option<(f64, u32)> {
         let g = self.grid_map(a);
-        for &s in &bricks.order {
-            let b = &bricks.slots[s];
-            if b.min_d > reach {
-                break;
-            }
-            let disp = (apply(a, &b.centre) - b.centre).norm() + lin * (b.radius + self.offset_radius) + self.slack;
-            if b.min_d > disp {
-                continue;
-            }
-            for c in &b.cells {
-                if c.min_d > disp {
+        for towards in [true, false] {
+            for &s in &bricks.order {
+                let b = &bricks.slots[s];
+                if b.min_d > reach {
                     break;
                 }
-                for k in c.start as usize..c.end as usize {
-                    let (d, idx, _) = b.items[k];
-                    if d > disp {
+                let v = apply(a, &b.centre) - b.centre;
+                if (v.dot(&b.outward) < 0.0) != towards {
+                    continue;
+                }
+                let disp = v.norm() + lin * (b.radius + self.offset_radius) + self.slack;
+                if b.min_d > disp {
+                    continue;
+                }
+                for c in &b.cells {
+                    if c.min_d > disp {
                         break;
                     }
-                    if self.lands_inside(&g, &b.pos[k]) && visit(d, idx) {
-                        return Some((d, idx));
+                    for k in c.start as usize..c.end as usize {
+                        let (d, idx, _) = b.items[k];
+                        if d > disp {
+                            break;
+                        }
+                        if self.lands_inside(&g, &b.pos[k]) && visit(d, idx) {
+                            return Some((d, idx));
+                        }
                     }
                 }
             }
@@ -287,9 +308,8 @@ impl HitTest<'_> {
         out
     }
 
-    /// The first voxel that lands inside the tumor under member `a`, if any, in the bricks'
-    /// order (bricks by nearest voxel to the tumor, then cells, then voxels by distance and
-    /// index). `reach` bounds the member's displacement anywhere (+ slack); `lin` is
+    /// The first voxel that lands inside the tumor under member `a`, if any, in the search
+    /// order of [`HitTest::search`]. `reach` bounds the member's displacement anywhere (+ slack); `lin` is
     /// ‖L − I‖₂. [`Bricks::refresh`] must have run since the last change.
     pub fn first_hit(&self, bricks: &Bricks, a: &[f64; 12], reach: f64, lin: f64) -> Option<(f64, u32)> {
         self.search(bricks, a, reach, lin, |_, _| true)

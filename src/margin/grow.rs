@@ -139,7 +139,7 @@ impl Reach {
 }
 
 fn bricks_of(roi: &Roi, voxels: &[u32]) -> Bricks {
-    let mut b = Bricks::new(roi.spacing_mm);
+    let mut b = Bricks::new(roi.spacing_mm, roi.bounding_ball().0);
     for &v in voxels {
         b.insert(roi.geometry.unlinear(v as usize), v, roi.geometry.world_of(v as usize), roi.dist_mm[v as usize]);
     }
@@ -154,27 +154,56 @@ fn hit_test<'a>(roi: &'a Roi, corners: bool, offsets: &'a [crate::math::Vector3]
 /// Members used to estimate which shell voxels are at risk (see [`TransferBase::AtRisk`]).
 pub const AT_RISK_SAMPLE: usize = 1024;
 
-/// Initial analysed shell: voxels 26-adjacent to `solid` (tumor ∪ margin) and not in it.
+/// Initial analysed shell: voxels 26-adjacent to `solid` (tumor ∪ margin) and not in it, in
+/// index order. Only the solid's bounding box grown by one voxel is visited, slice by slice in
+/// parallel.
 pub fn shell_of(roi: &Roi, solid: &[u8]) -> Result<Vec<u32>, MarginError> {
     let nb = neighbours26();
     let dims = roi.geometry.dims;
-    let mut out = Vec::new();
-    for idx in 0..solid.len() {
-        if solid[idx] != 0 {
-            continue;
+    let (mut lo, mut hi) = (dims, [0usize; 3]);
+    for (idx, _) in solid.iter().enumerate().filter(|(_, &s)| s != 0) {
+        let c = roi.geometry.unlinear(idx);
+        for a in 0..3 {
+            lo[a] = lo[a].min(c[a]);
+            hi[a] = hi[a].max(c[a]);
         }
-        let [i, j, k] = roi.geometry.unlinear(idx);
-        let touches = nb.iter().any(|o| {
-            let (a, b, c) = (i as i64 + o[0], j as i64 + o[1], k as i64 + o[2]);
-            a >= 0 && b >= 0 && c >= 0 && (a as usize) < dims[0] && (b as usize) < dims[1] && (c as usize) < dims[2]
-                && solid[roi.geometry.linear(a as usize, b as usize, c as usize)] != 0
-        });
-        if touches {
-            if roi.on_border(idx) {
-                return Err(MarginError::RoiExhausted { iterations: 0, risk: f64::NAN, padding_mm: roi.padding_mm });
+    }
+    if lo[0] > hi[0] {
+        return Ok(Vec::new());
+    }
+    for a in 0..3 {
+        lo[a] = lo[a].saturating_sub(1);
+        hi[a] = (hi[a] + 1).min(dims[a] - 1);
+    }
+    let slices: Vec<Result<Vec<u32>, MarginError>> = (lo[2]..=hi[2])
+        .into_par_iter()
+        .map(|k| {
+            let mut out = Vec::new();
+            for j in lo[1]..=hi[1] {
+                for i in lo[0]..=hi[0] {
+                    let idx = roi.geometry.linear(i, j, k);
+                    if solid[idx] != 0 {
+                        continue;
+                    }
+                    let touches = nb.iter().any(|o| {
+                        let (a, b, c) = (i as i64 + o[0], j as i64 + o[1], k as i64 + o[2]);
+                        a >= 0 && b >= 0 && c >= 0 && (a as usize) < dims[0] && (b as usize) < dims[1] && (c as usize) < dims[2]
+                            && solid[roi.geometry.linear(a as usize, b as usize, c as usize)] != 0
+                    });
+                    if touches {
+                        if roi.on_border(idx) {
+                            return Err(MarginError::RoiExhausted { iterations: 0, risk: f64::NAN, padding_mm: roi.padding_mm });
+                        }
+                        out.push(idx as u32);
+                    }
+                }
             }
-            out.push(idx as u32);
-        }
+            Ok(out)
+        })
+        .collect();
+    let mut out = Vec::new();
+    for s in slices {
+        out.extend(s?);
     }
     Ok(out)
 }
@@ -215,13 +244,20 @@ pub fn grow(roi: &Roi, model: &RiskModel, method: Method, opts: &GrowOptions, pr
     };
     // Ranking keys, and whether each voxel lands inside the tumor under one of the first
     // AT_RISK_SAMPLE members (a property of the voxel alone, computed once).
-    let entries_of = |voxels: &[u32], bricks: &Bricks, bounds: &[f64]| -> Vec<Entry> {
-        let at_risk: std::collections::HashSet<u32> = if need_at_risk {
-            (0..n.min(AT_RISK_SAMPLE)).into_par_iter().flat_map_iter(|i| test.all_hits(bricks, &model.affines[i], bounds[i] + slack, lin[i])).collect()
-        } else {
-            Default::default()
-        };
-        let mut e: Vec<Entry> = voxels.par_iter().map(|&idx| Entry { key: key_of(idx), idx, at_risk: at_risk.contains(&idx) }).collect();
+    // risk_stamp[v] == call: v lands inside under one of the sampled members (no clearing
+    // between calls).
+    let mut risk_stamp: Vec<u32> = vec![0; roi.tumor.len()];
+    let mut call = 0u32;
+    let mut entries_of = |voxels: &[u32], bricks: &Bricks, bounds: &[f64]| -> Vec<Entry> {
+        call += 1;
+        if need_at_risk {
+            let hits: Vec<Vec<u32>> = (0..n.min(AT_RISK_SAMPLE)).into_par_iter().map(|i| test.all_hits(bricks, &model.affines[i], bounds[i] + slack, lin[i])).collect();
+            for v in hits.iter().flatten() {
+                risk_stamp[*v as usize] = call;
+            }
+        }
+        let stamp = &risk_stamp;
+        let mut e: Vec<Entry> = voxels.par_iter().map(|&idx| Entry { key: key_of(idx), idx, at_risk: stamp[idx as usize] == call }).collect();
         sort_entries(&mut e);
         e
     };
@@ -247,9 +283,13 @@ pub fn grow(roi: &Roi, model: &RiskModel, method: Method, opts: &GrowOptions, pr
         // II-C: overall risk, incrementally.
         let bounds = &reach.bounds;
         let scan = |i: usize, bricks: &Bricks| test.first_hit(bricks, &model.affines[i], bounds[i] + slack, lin[i]).map(|h| h.1);
+        // A member whose reach falls short of every new voxel cannot hit one (the search
+        // would stop at its first brick; skipping it here saves the call).
+        let fresh_min = fresh_bricks.min_d();
         member_hit.par_iter_mut().enumerate().for_each(|(i, h)| match *h {
             Some(v) if state[v as usize] == SHELL => {}
             Some(_) => *h = scan(i, &shell_bricks),
+            None if bounds[i] + slack < fresh_min => {}
             None => *h = scan(i, &fresh_bricks),
         });
         let hits = member_hit.iter().filter(|h| h.is_some()).count();
