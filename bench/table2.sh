@@ -30,7 +30,7 @@ plan() {
 [ -f "$out/real-paper/report.json" ] || plan "$out/real-paper" --preset paper
 [ -f "$out/real-default/report.json" ] || plan "$out/real-default"
 # Equal risk: the variable margin at the uniform margin's achieved risk.
-for c in phantom-default real-default phantom-paper; do
+for c in phantom-default real-default phantom-paper real-paper; do
   a=$(python3 -c "import json,sys; m={x['method']:x for x in json.load(open(sys.argv[1]))['margins']}; print(max(m['uniform']['risk'], 1e-9))" "$out/$c/report.json")
   if [ ! -f "$out/$c-equal/report.json" ]; then
     extra=(); [[ $c == *paper ]] && extra=(--preset paper)
@@ -72,7 +72,7 @@ t2("The same with our defaults", [("phantom", "phantom-default"), ("real kidney"
 print("\nEqual risk: the variable margin regrown to the risk the uniform margin achieved\n")
 print("| case | uniform risk | uniform cm³ | variable at that risk: risk | variable cm³ | variable / uniform |")
 print("|---|---|---|---|---|---|")
-for c in ["phantom-default", "real-default", "phantom-paper"]:
+for c in ["phantom-default", "real-default", "phantom-paper", "real-paper"]:
     u = {m["method"]: m for m in rep(c)["margins"]}["uniform"]
     v = rep(c + "-equal")["margins"][0]
     print(f"| {c} | {u['risk']:.4f} | {u['margin_volume_cm3']:.2f} | {v['risk']:.4f} | {v['margin_volume_cm3']:.2f} | {v['margin_volume_cm3'] / u['margin_volume_cm3']:.2f} |")

@@ -23,7 +23,8 @@ registration:
     count: null
     fraction: null
   ensemble_grid_mm: null       # point_to_plane ensemble: O(1) signed-distance grid cell in mm, e.g. 1.0
-                               # (~40x faster; members differ ~0.07 mm RMS; null: exact search)
+                               # (~40x faster; members differ ~0.07 mm RMS, spread ~3 % smaller;
+                               # null: exact search)
 ensemble:
   n_registrations: 2000        # Nr, [1, 1000000]
   noise_sd_mm: 1.0             # fresh N(0, sigma^2 I) noise added to every swab point

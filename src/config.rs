@@ -71,8 +71,8 @@ pub struct RegistrationConfig {
     pub target_points: TargetPoints,
     /// Point-to-plane ensemble: cell size (mm) of the O(1) signed-distance grid around the
     /// swab (≈ 40× faster ICP). `null` (default) uses the exact closest point on the mesh:
-    /// the grid's members differ by ~0.07 mm RMS at the tumor and its spread is ~1 % smaller,
-    /// so it is opt-in until it is made exact.
+    /// the grid's members differ by ~0.07 mm RMS at the tumor and its spread is ~3 % smaller
+    /// (it would report a slightly lower risk), so it is opt-in until it is made exact.
     pub ensemble_grid_mm: Option<f64>,
 }
 

@@ -5,6 +5,7 @@
 
 use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, Normal};
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::error::VolumeError;
@@ -108,11 +109,7 @@ pub fn procedural_kidney(placement: &TumorPlacement, seed: u64) -> Result<Phanto
         hilum.norm() > 15.0
     };
     let mut kidney = Mask::empty(g.clone());
-    for idx in 0..g.len() {
-        if inside_kidney(&g.world_of(idx)) {
-            kidney.data[idx] = 1;
-        }
-    }
+    kidney.data.par_iter_mut().enumerate().for_each(|(idx, v)| *v = inside_kidney(&g.world_of(idx)) as u8);
     let tumor = implant_tumor(&kidney, placement, seed)?;
     let centre = tumor.1;
     let mut tumor_mask = tumor.0;
