@@ -31,6 +31,17 @@ impl TriMesh {
         (b - a).cross(&(c - a))
     }
 
+    /// Unit normal of triangle `t` (+z for a degenerate triangle).
+    pub fn unit_face_normal(&self, t: usize) -> Vector3 {
+        let n = self.face_normal(t);
+        let l = n.norm();
+        if l > 0.0 {
+            n / l
+        } else {
+            Vector3::z()
+        }
+    }
+
     pub fn area(&self) -> f64 {
         (0..self.triangles.len()).map(|t| 0.5 * self.face_normal(t).norm()).sum()
     }

@@ -59,6 +59,12 @@ pub fn closest_on_triangle(p: &Point3, a: &Point3, b: &Point3, c: &Point3) -> Po
     a + ab * v + ac * w
 }
 
+/// World position of grid node (i, j, k) for origin `lo` and cell `h_mm`.
+#[inline]
+fn node_centre(lo: &Point3, h_mm: f64, i: usize, j: usize, k: usize) -> Point3 {
+    Point3::new(lo.x + i as f64 * h_mm, lo.y + j as f64 * h_mm, lo.z + k as f64 * h_mm)
+}
+
 /// The 13 neighbours visited before a node in raster order (x fastest), as (di, dj, dk).
 fn half_neighbourhood() -> Vec<(i64, i64, i64)> {
     let mut half = Vec::new();
@@ -83,7 +89,7 @@ fn half_neighbourhood() -> Vec<(i64, i64, i64)> {
 fn nearest_triangles(tris: &[[Point3; 3]], lo: Point3, h_mm: f64, dims: [usize; 3]) -> Vec<u32> {
     let n = dims[0] * dims[1] * dims[2];
     let slice = dims[0] * dims[1];
-    let centre = |i: usize, j: usize, k: usize| Point3::new(lo.x + i as f64 * h_mm, lo.y + j as f64 * h_mm, lo.z + k as f64 * h_mm);
+    let centre = |i: usize, j: usize, k: usize| node_centre(&lo, h_mm, i, j, k);
     // Each triangle's node box (grown by 1.5 cells, clamped to the grid), if it meets the grid.
     let boxes: Vec<Option<([usize; 3], [usize; 3])>> = tris
         .par_iter()
@@ -243,21 +249,14 @@ pub struct GridTarget<'a> {
 }
 
 impl<'a> GridTarget<'a> {
-    /// Grid of cell size `h_mm` over `[lo, hi]` (image mm); `exact` (the mesh's exact search)
-    /// answers outside it.
-    pub fn new(mesh: &TriMesh, lo: Point3, hi: Point3, h_mm: f64, exact: &'a dyn Target) -> Result<Self, RegistrationError> {
+    /// Grid of cell size `h_mm` over `[lo, hi]` (image mm); `fallback` (the mesh's exact
+    /// search) answers outside it.
+    pub fn new(mesh: &TriMesh, lo: Point3, hi: Point3, h_mm: f64, fallback: &'a dyn Target) -> Result<Self, RegistrationError> {
         if mesh.is_empty() {
             return Err(RegistrationError::EmptyTarget);
         }
-        let fallback = exact;
         let tris: Vec<[Point3; 3]> = (0..mesh.triangles.len()).map(|t| mesh.triangle(t)).collect();
-        let normals: Vec<Vector3> = (0..mesh.triangles.len())
-            .map(|t| {
-                let n = mesh.face_normal(t);
-                let l = n.norm();
-                if l > 0.0 { n / l } else { Vector3::z() }
-            })
-            .collect();
+        let normals: Vec<Vector3> = (0..mesh.triangles.len()).map(|t| mesh.unit_face_normal(t)).collect();
         let mut dims = [0usize; 3];
         for a in 0..3 {
             dims[a] = (((hi[a] - lo[a]) / h_mm).ceil().max(1.0) as usize + 1).min(2048);
@@ -267,7 +266,7 @@ impl<'a> GridTarget<'a> {
             return Err(RegistrationError::EmptyTarget);
         }
         let cell_tri = nearest_triangles(&tris, lo, h_mm, dims);
-        let centre = |i: usize, j: usize, k: usize| Point3::new(lo.x + i as f64 * h_mm, lo.y + j as f64 * h_mm, lo.z + k as f64 * h_mm);
+        let centre = |i: usize, j: usize, k: usize| node_centre(&lo, h_mm, i, j, k);
         // Signed distance and normal at every node from its nearest triangle.
         let field: Vec<[f32; 4]> = (0..n)
             .into_par_iter()

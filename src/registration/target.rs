@@ -72,17 +72,7 @@ impl MeshTarget {
         if mesh.is_empty() {
             return Err(RegistrationError::EmptyTarget);
         }
-        let normals = (0..mesh.triangles.len())
-            .map(|t| {
-                let n = mesh.face_normal(t);
-                let l = n.norm();
-                if l > 0.0 {
-                    n / l
-                } else {
-                    Vector3::z()
-                }
-            })
-            .collect();
+        let normals = (0..mesh.triangles.len()).map(|t| mesh.unit_face_normal(t)).collect();
         let m = parry3d_f64::shape::TriMesh::new(mesh.vertices.clone(), mesh.triangles.clone())
             .map_err(|_| RegistrationError::EmptyTarget)?;
         Ok(Self { mesh: m, normals, n_vertices: mesh.vertices.len() })
@@ -90,6 +80,13 @@ impl MeshTarget {
 }
 
 impl MeshTarget {
+    /// parry's unbounded closest-point search: (triangle, closest point).
+    #[inline]
+    fn closest_anywhere(&self, p: &Point3) -> (u32, Point3) {
+        let (tri, (proj, _)) = CompositeShapeRef(&self.mesh).project_local_point_and_get_feature(p);
+        (tri, proj.point)
+    }
+
     /// parry's closest-point search (the same traversal and leaf test as
     /// `project_local_point_and_get_feature`) restricted to costs below `max_dist`.
     #[inline]
@@ -112,8 +109,8 @@ impl MeshTarget {
 impl Target for MeshTarget {
     #[inline]
     fn closest(&self, p: &Point3) -> (Point3, Vector3) {
-        let (tri, (proj, _)) = CompositeShapeRef(&self.mesh).project_local_point_and_get_feature(p);
-        (proj.point, self.normals[tri as usize])
+        let (tri, q) = self.closest_anywhere(p);
+        (q, self.normals[tri as usize])
     }
 
     /// Warm start: the distance to the hinted triangle (last iteration's answer) bounds the
@@ -131,9 +128,9 @@ impl Target for MeshTarget {
                 return (q, self.normals[t as usize]);
             }
         }
-        let (tri, (proj, _)) = CompositeShapeRef(&self.mesh).project_local_point_and_get_feature(p);
+        let (tri, q) = self.closest_anywhere(p);
         *hint = tri;
-        (proj.point, self.normals[tri as usize])
+        (q, self.normals[tri as usize])
     }
     fn size(&self) -> usize {
         self.n_vertices
