@@ -8,11 +8,22 @@
 //! so a member's search touches only the few bricks near where it moves the tissue.
 
 //!
-//! The bound only skips voxels that cannot hit, so whether a member hits is exact; which
+//! Within a brick a member is a translation by its displacement at the brick centre, give or
+//! take ‖L − I‖₂ (r + |o|), a few hundredths of a millimetre. The shell and the tumor share one
+//! grid, so every voxel of the brick lands in the tumor voxel at its own grid position shifted
+//! by the same whole number of voxels per axis, or by one more or one less where the rounding
+//! is ambiguous. Whether the brick's voxels shifted by s hit the tumor is a property of the
+//! brick alone, computed once per shift s and brick (lazily, when a member first needs it):
+//! a member skips a brick unless one of its candidate shifts hits. Proving that a member hits
+//! nothing thus costs one table lookup per brick instead of one test per voxel.
+//!
+//! Both bounds only skip voxels that cannot hit, so whether a member hits is exact; which
 //! hitting voxel it reports is the first in the search order: bricks the member moves towards
 //! the tumor first (deterministic, thread-independent).
 
 use std::collections::HashMap;
+use std::sync::atomic::{AtomicU8, Ordering};
+use std::sync::OnceLock;
 
 use crate::margin::risk::{apply, TumorLookup};
 use crate::math::{Point3, Vector3};
@@ -25,6 +36,11 @@ struct Brick {
     /// (distance to the tumor, voxel index, cell within the brick), grouped by cell.
     items: Vec<(f64, u32, u32)>,
     pos: Vec<Point3>,
+    /// Grid coordinates of the items.
+    ijk: Vec<[i32; 3]>,
+    /// Per whole-voxel shift s (|s_a| ≤ the set's shift radius): unknown (0), the brick's voxels
+    /// shifted by s miss the tumor (1) or hit it (2). Reset whenever the brick changes.
+    shifts: OnceLock<Vec<AtomicU8>>,
     cells: Vec<Cell>,
     min_d: f64,
     centre: Point3,
@@ -62,7 +78,16 @@ pub struct Bricks {
     order: Vec<usize>,
     len: usize,
     focus: Point3,
+    /// Largest whole-voxel shift per axis kept in a brick's shift table.
+    shift_radius: i32,
 }
+
+const SHIFT_UNKNOWN: u8 = 0;
+const SHIFT_MISSES: u8 = 1;
+const SHIFT_HITS: u8 = 2;
+/// Shifts up to this displacement (mm) per axis are tabulated; a member moving a brick
+/// farther searches it voxel by voxel.
+const SHIFT_TABLE_MM: f64 = 3.0;
 
 /// The ‖L − I‖₂ of every member (spectral norm of its linear part minus identity).
 pub fn linear_deviation_norms(affines: &[[f64; 12]]) -> Vec<f64> {
@@ -86,7 +111,8 @@ impl Bricks {
     /// Bricks for a grid of `spacing_mm`; `focus` (the tumor's centre) orients the search.
     pub fn new(spacing_mm: f64, focus: Point3) -> Self {
         let voxels_per_brick = ((BRICK_MM / spacing_mm).round() as usize).max(2);
-        Self { voxels_per_brick, slots: Vec::new(), by_key: HashMap::new(), order: Vec::new(), len: 0, focus }
+        let shift_radius = ((SHIFT_TABLE_MM / spacing_mm).ceil() as i32).clamp(2, 16);
+        Self { voxels_per_brick, slots: Vec::new(), by_key: HashMap::new(), order: Vec::new(), len: 0, focus, shift_radius }
     }
 
     pub fn len(&self) -> usize {
@@ -108,7 +134,19 @@ impl Bricks {
         let slot = match self.by_key.get(&key) {
             Some(&s) => s,
             None => {
-                self.slots.push(Brick { key, items: Vec::new(), pos: Vec::new(), cells: Vec::new(), min_d: f64::INFINITY, centre: p, radius: 0.0, outward: Vector3::zeros(), dirty: true });
+                self.slots.push(Brick {
+                    key,
+                    items: Vec::new(),
+                    pos: Vec::new(),
+                    ijk: Vec::new(),
+                    shifts: OnceLock::new(),
+                    cells: Vec::new(),
+                    min_d: f64::INFINITY,
+                    centre: p,
+                    radius: 0.0,
+                    outward: Vector3::zeros(),
+                    dirty: true,
+                });
                 self.by_key.insert(key, self.slots.len() - 1);
                 self.slots.len() - 1
             }
@@ -118,6 +156,7 @@ impl Bricks {
         let b = &mut self.slots[slot];
         b.items.push((d, idx, cell));
         b.pos.push(p);
+        b.ijk.push([ijk[0] as i32, ijk[1] as i32, ijk[2] as i32]);
         b.dirty = true;
         self.len += 1;
     }
@@ -131,16 +170,19 @@ impl Bricks {
             let b = &mut self.slots[s];
             let before = b.items.len();
             let mut keep_pos = Vec::with_capacity(before);
+            let mut keep_ijk = Vec::with_capacity(before);
             let mut keep = Vec::with_capacity(before);
-            for (it, p) in b.items.iter().zip(&b.pos) {
+            for ((it, p), c) in b.items.iter().zip(&b.pos).zip(&b.ijk) {
                 if !gone(it.1) {
                     keep.push(*it);
                     keep_pos.push(*p);
+                    keep_ijk.push(*c);
                 }
             }
             self.len -= before - keep.len();
             b.items = keep;
             b.pos = keep_pos;
+            b.ijk = keep_ijk;
             b.dirty = true;
         }
     }
@@ -156,6 +198,8 @@ impl Bricks {
             });
             b.items = perm.iter().map(|&i| b.items[i]).collect();
             b.pos = perm.iter().map(|&i| b.pos[i]).collect();
+            b.ijk = perm.iter().map(|&i| b.ijk[i]).collect();
+            b.shifts = OnceLock::new();
             b.cells.clear();
             let mut start = 0usize;
             while start < b.items.len() {
@@ -187,6 +231,22 @@ impl Bricks {
         self.order.iter().map(|&s| (self.slots[s].centre - centre).norm() + self.slots[s].radius).fold(0.0, f64::max)
     }
 
+    /// How many (brick, shift) entries are tabulated as missing and as hitting the tumor.
+    #[cfg(test)]
+    pub fn tabulated_shifts(&self) -> [usize; 2] {
+        let mut n = [0; 2];
+        for t in self.slots.iter().filter_map(|b| b.shifts.get()) {
+            for e in t {
+                match e.load(Ordering::Relaxed) {
+                    SHIFT_MISSES => n[0] += 1,
+                    SHIFT_HITS => n[1] += 1,
+                    _ => {}
+                }
+            }
+        }
+        n
+    }
+
     /// All voxel indices (any order).
     pub fn indices(&self) -> impl Iterator<Item = u32> + '_ {
         self.order.iter().flat_map(move |&s| self.slots[s].items.iter().map(|it| it.1))
@@ -203,6 +263,9 @@ pub struct HitTest<'a> {
     /// Half diagonal of a tumor voxel (+ the corner offset when sampling corners).
     pub slack: f64,
     pub tumor: &'a TumorLookup<'a>,
+    /// Consult the bricks' shift tables (always on outside tests; a test turns it off to
+    /// compare with the voxel-by-voxel search).
+    pub use_shift_tables: bool,
 }
 
 /// The mask as a bit set (bit v of word v/64).
@@ -256,6 +319,65 @@ impl HitTest<'_> {
         })
     }
 
+    /// Can a voxel of brick `b`, which member `a` (with ‖L − I‖₂ = `lin`) displaces by `v` at
+    /// the brick's centre, land inside the tumor? `false` is a proof; `true` means the brick
+    /// must be searched. Grid index of a sample p = x + o under `a`:
+    /// f = ijk(x) + o/h + ½ + (v + (L − I)(p − c))/h, so floor(f) − ijk(x) lies per axis in
+    /// [⌊o/h + ½ + (v − ε)/h⌋, ⌊o/h + ½ + (v + ε)/h⌋] with ε = ‖L − I‖₂ (r + |o|).
+    fn brick_may_hit(&self, bricks: &Bricks, b: &Brick, v: &Vector3, lin: f64) -> bool {
+        let r = bricks.shift_radius;
+        let inv = 1.0 / self.tumor.spacing_mm;
+        // 1e-7 voxel covers the rounding of the composed map (its entries are ≲ 1e3).
+        let eps = lin * (b.radius + self.offset_radius) * inv + 1e-7;
+        let (mut lo, mut hi) = ([0i32; 3], [0i32; 3]);
+        for a in 0..3 {
+            let (o_lo, o_hi) = self.offsets.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), o| (l.min(o[a] * inv), h.max(o[a] * inv)));
+            let f_lo = v[a] * inv + 0.5 + o_lo - eps;
+            let f_hi = v[a] * inv + 0.5 + o_hi + eps;
+            if !(f_lo >= -(r as f64) && f_hi < (r + 1) as f64) {
+                return true;
+            }
+            // floor for arguments ≥ −r (no libm call on baseline x86-64).
+            lo[a] = (f_lo + (r + 1) as f64) as i32 - (r + 1);
+            hi[a] = (f_hi + (r + 1) as f64) as i32 - (r + 1);
+        }
+        let w = (2 * r + 1) as usize;
+        let table = b.shifts.get_or_init(|| (0..w * w * w).map(|_| AtomicU8::new(SHIFT_UNKNOWN)).collect());
+        for sz in lo[2]..=hi[2] {
+            for sy in lo[1]..=hi[1] {
+                for sx in lo[0]..=hi[0] {
+                    let e = &table[(sx + r) as usize + w * ((sy + r) as usize + w * (sz + r) as usize)];
+                    let state = match e.load(Ordering::Relaxed) {
+                        SHIFT_UNKNOWN => {
+                            // A pure function of the brick and s: racing threads store the same.
+                            let s = if self.shifted_hits(b, [sx, sy, sz]) { SHIFT_HITS } else { SHIFT_MISSES };
+                            e.store(s, Ordering::Relaxed);
+                            s
+                        }
+                        s => s,
+                    };
+                    if state == SHIFT_HITS {
+                        return true;
+                    }
+                }
+            }
+        }
+        false
+    }
+
+    /// Does some voxel of `b`, shifted by `s` whole voxels, fall on a tumor voxel?
+    fn shifted_hits(&self, b: &Brick, s: [i32; 3]) -> bool {
+        let d = self.tumor.dims;
+        b.ijk.iter().any(|c| {
+            let (i, j, k) = (c[0] + s[0], c[1] + s[1], c[2] + s[2]);
+            if i < 0 || j < 0 || k < 0 || i as usize >= d[0] || j as usize >= d[1] || k as usize >= d[2] {
+                return false;
+            }
+            let v = i as usize + d[0] * (j as usize + d[1] * k as usize);
+            self.bits[v >> 6] >> (v & 63) & 1 != 0
+        })
+    }
+
     /// Visit every voxel that may land inside the tumor under `a` until `visit` returns true;
     /// returns that voxel. Two passes over the bricks (by nearest voxel): first those the
     /// member moves towards the tumor (where its hits are), then the rest; within a brick,
@@ -276,7 +398,7 @@ impl HitTest<'_> {
                     continue;
                 }
                 let disp = v.norm() + lin * (b.radius + self.offset_radius) + self.slack;
-                if b.min_d > disp {
+                if b.min_d > disp || (self.use_shift_tables && !self.brick_may_hit(bricks, b, &v, lin)) {
                     continue;
                 }
                 for c in &b.cells {

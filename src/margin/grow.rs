@@ -148,7 +148,7 @@ fn bricks_of(roi: &Roi, voxels: &[u32]) -> Bricks {
 }
 
 fn hit_test<'a>(roi: &'a Roi, corners: bool, offsets: &'a [crate::math::Vector3], lookup: &'a crate::margin::risk::TumorLookup<'a>) -> HitTest<'a> {
-    HitTest { bits: crate::margin::bricks::bitset(&roi.tumor), offsets, offset_radius: offsets.iter().map(|o| o.norm()).fold(0.0, f64::max), slack: reach_slack(roi, corners), tumor: lookup }
+    HitTest { bits: crate::margin::bricks::bitset(&roi.tumor), offsets, offset_radius: offsets.iter().map(|o| o.norm()).fold(0.0, f64::max), slack: reach_slack(roi, corners), tumor: lookup, use_shift_tables: true }
 }
 
 /// Members used to estimate which shell voxels are at risk (see [`TransferBase::AtRisk`]).
@@ -571,6 +571,16 @@ mod tests {
                     assert_eq!(first.is_some(), !want.is_empty());
                     assert!(first.is_none_or(|(_, v)| want.contains(&v)));
                 }
+                // The shift tables only skip bricks that cannot hit: every member's first hit
+                // (what the growth records) and hit list equal the voxel-by-voxel search's.
+                let plain = HitTest { use_shift_tables: false, ..hit_test(&roi, corners, &offsets, &lookup) };
+                for (i, a) in model.affines.iter().enumerate() {
+                    let reach = bounds[i] + test.slack;
+                    assert_eq!(test.first_hit(&bricks, a, reach, lin[i]), plain.first_hit(&bricks, a, reach, lin[i]), "member {i}, grow_by {grow_by}, corners {corners}");
+                    assert_eq!(test.all_hits(&bricks, a, reach, lin[i]), plain.all_hits(&bricks, a, reach, lin[i]), "member {i}");
+                }
+                let [misses, hits] = bricks.tabulated_shifts();
+                assert!(misses > 0 && hits > 0, "the tables were consulted and decided both ways: {misses} misses, {hits} hits");
             }
         }
     }
