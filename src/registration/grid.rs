@@ -7,6 +7,7 @@
 //! difference to the exact search is measured in the tests.
 
 use rayon::prelude::*;
+use wide::f32x4;
 
 use crate::error::RegistrationError;
 use crate::math::{Point3, Vector3};
@@ -326,7 +327,8 @@ impl Target for GridTarget<'_> {
         let fy = (p.y - self.origin.y) * self.inv_h;
         let fz = (p.z - self.origin.z) * self.inv_h;
         if fx >= 0.0 && fy >= 0.0 && fz >= 0.0 {
-            let (i, j, k) = (fx as usize, fy as usize, fz as usize);
+            // (Through i32: one conversion instruction; an index that large fails the test below.)
+            let (i, j, k) = (fx as i32 as usize, fy as i32 as usize, fz as i32 as usize);
             if i + 1 < self.dims[0] && j + 1 < self.dims[1] && k + 1 < self.dims[2] {
                 let (u, v, w) = ((fx - i as f64) as f32, (fy - j as f64) as f32, (fz - k as f64) as f32);
                 let nx = self.dims[0];
@@ -336,22 +338,20 @@ impl Target for GridTarget<'_> {
                 // from the surface). A node without a triangle is NaN, and NaN survives any
                 // weight (0·NaN = NaN): one check after the sum.
                 let (u1, v1, w1) = (1.0 - u, 1.0 - v, 1.0 - w);
-                let mut acc = [0.0f32; 4];
-                for (off, wt) in [
-                    (0, u1 * v1 * w1),
-                    (1, u * v1 * w1),
-                    (nx, u1 * v * w1),
-                    (nx + 1, u * v * w1),
-                    (nxy, u1 * v1 * w),
-                    (nxy + 1, u * v1 * w),
-                    (nxy + nx, u1 * v * w),
-                    (nxy + nx + 1, u * v * w),
-                ] {
-                    let f = &self.field[base + off];
-                    for c in 0..4 {
-                        acc[c] += wt * f[c];
-                    }
-                }
+                // Four lanes [d, nx, ny, nz] at once, summed corner by corner in a fixed order;
+                // one bounds check for the cell's two slices.
+                let Some((lo, hi)) = self.field.get(base..base + nxy + nx + 2).map(|c| c.split_at(nxy)) else { return self.fallback.closest(p) };
+                let (f, g) = (|o: usize| f32x4::from(lo[o]), |o: usize| f32x4::from(hi[o]));
+                let s = f32x4::splat;
+                let acc = (f(0) * s(u1 * v1 * w1)
+                    + f(1) * s(u * v1 * w1)
+                    + f(nx) * s(u1 * v * w1)
+                    + f(nx + 1) * s(u * v * w1)
+                    + g(0) * s(u1 * v1 * w)
+                    + g(1) * s(u * v1 * w)
+                    + g(nx) * s(u1 * v * w)
+                    + g(nx + 1) * s(u * v * w))
+                    .to_array();
                 if !acc[0].is_nan() {
                     let n = Vector3::new(acc[1] as f64, acc[2] as f64, acc[3] as f64);
                     let l = n.norm();
@@ -521,6 +521,48 @@ mod tests {
         eprintln!("grid vs exact closest distance: within 3 mm median {n50:.2e} mm, p99 {n99:.2e} mm; beyond 3 mm p99 relative {f99:.2e}");
         assert!(n50 < 0.01 && n99 < 0.1, "near the surface: median {n50}, p99 {n99}");
         assert!(f99 < 0.03, "far from the surface: p99 relative {f99}");
+        // The four-lane lookup is bit for bit the scalar trilinear interpolation it replaced.
+        let mut inside = 0;
+        for s in &sample {
+            let p = s + Vector3::new(rng.random::<f64>() - 0.5, rng.random::<f64>() - 0.5, rng.random::<f64>() - 0.5) * 30.0;
+            let got = grid.closest(&p);
+            match scalar_lookup(&grid, &p) {
+                Some(want) => {
+                    inside += 1;
+                    assert_eq!((got.0.coords.map(f64::to_bits), got.1.map(f64::to_bits)), (want.0.coords.map(f64::to_bits), want.1.map(f64::to_bits)), "at {p}");
+                }
+                None => assert_eq!(got, exact.closest(&p), "outside the grid: the exact search"),
+            }
+        }
+        assert!(inside > 2000, "{inside} of {} points inside the grid", sample.len());
+    }
+
+    /// The lookup as first written: per-lane scalar sums, per-corner indexing.
+    fn scalar_lookup(g: &GridTarget, p: &Point3) -> Option<(Point3, Vector3)> {
+        let f = [(p.x - g.origin.x) * g.inv_h, (p.y - g.origin.y) * g.inv_h, (p.z - g.origin.z) * g.inv_h];
+        if f.iter().any(|&x| x < 0.0) {
+            return None;
+        }
+        let (i, j, k) = (f[0] as usize, f[1] as usize, f[2] as usize);
+        if i + 1 >= g.dims[0] || j + 1 >= g.dims[1] || k + 1 >= g.dims[2] {
+            return None;
+        }
+        let (u, v, w) = ((f[0] - i as f64) as f32, (f[1] - j as f64) as f32, (f[2] - k as f64) as f32);
+        let (nx, nxy) = (g.dims[0], g.dims[0] * g.dims[1]);
+        let base = i + nx * j + nxy * k;
+        let (u1, v1, w1) = (1.0 - u, 1.0 - v, 1.0 - w);
+        let mut acc = [0.0f32; 4];
+        for (off, wt) in [(0, u1 * v1 * w1), (1, u * v1 * w1), (nx, u1 * v * w1), (nx + 1, u * v * w1), (nxy, u1 * v1 * w), (nxy + 1, u * v1 * w), (nxy + nx, u1 * v * w), (nxy + nx + 1, u * v * w)] {
+            for c in 0..4 {
+                acc[c] += wt * g.field[base + off][c];
+            }
+        }
+        if acc[0].is_nan() {
+            return None;
+        }
+        let n = Vector3::new(acc[1] as f64, acc[2] as f64, acc[3] as f64);
+        let l = n.norm();
+        (l > 1e-9).then(|| (p - n / l * acc[0] as f64, n / l))
     }
 }
 
