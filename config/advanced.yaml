@@ -23,8 +23,9 @@ registration:
     count: null
     fraction: null
   ensemble_grid_mm: null       # point_to_plane ensemble: O(1) signed-distance grid cell in mm, e.g. 1.0
-                               # (~40x faster; members differ ~0.07 mm RMS, spread ~3 % smaller;
-                               # null: exact search)
+                               # (~40x faster; members differ ~0.07 mm RMS, spread ~3 % smaller:
+                               # a margin grown on it for alpha 0.01 has 1.3 % risk under the
+                               # exact ensemble; null: exact search)
 ensemble:
   n_registrations: 2000        # Nr, [1, 1000000]
   noise_sd_mm: 1.0             # fresh N(0, sigma^2 I) noise added to every swab point
