@@ -1,11 +1,11 @@
 # Soak and faults together: kinematics at 1 kHz (the phantom bag at 10×, back to back) for
-# SOAK_SECONDS (CI: 20; full: SOAK_SECONDS=600) while ~/compute_margin is called again and
+# SOAK_SECONDS (CI: 40; full: SOAK_SECONDS=600) while ~/compute_margin is called again and
 # again; meanwhile a garbage publisher (wrong type on the topic, NaN/inf, stamp 0, wrong
 # frame, one 4 MB message), a client that disconnects mid-call, and the plan files removed
 # and then replaced with garbage. The swab is capped at 1500 points (the rest count as
 # 'swab full'). Reports what the node counted and its memory.
 source "$(dirname "$0")/lib.sh"
-secs="${SOAK_SECONDS:-20}"
+secs="${SOAK_SECONDS:-40}"
 # A plan from files (the built-in phantom written out), so there are files to remove.
 "$bin/safemargin" phantom --out "$work/case" --seed 1 >/dev/null
 # The node runs with a fixed mmap threshold: blocks above 64 KiB go back to the system when
