@@ -94,6 +94,14 @@ fn demo_prints_the_comparison_and_keeps_the_tolerance() {
     let out2 = tmp().join("demo-json");
     let j: Value = serde_json::from_str(&ok(&["demo", "--out", out2.to_str().unwrap(), "--nr", "400", "--alpha", "0.05", "--json"])).unwrap();
     assert_eq!(j["margins"][0]["margin_voxels"], margins[0]["margin_voxels"], "same seed, same margin");
+    // `check --method both` against the run's own ensemble reproduces both in-sample risks.
+    let both: Value = serde_json::from_str(&ok(&["check", out.to_str().unwrap(), "--ensemble", out.join("ensemble.csv").to_str().unwrap(), "--method", "both", "--json"])).unwrap();
+    let both = both.as_array().expect("an array for both methods");
+    assert_eq!(both.len(), 2);
+    for (c, m) in both.iter().zip(margins) {
+        assert_eq!(c["risk"].as_f64(), m["risk"].as_f64(), "{} vs {}", c["segment"], m["method"]);
+    }
+    assert_eq!((both[0]["segment"].as_str(), both[1]["segment"].as_str()), (Some("margin"), Some("uniform margin")));
 }
 
 #[test]

@@ -613,24 +613,34 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Check { run_dir, ensemble, method, json } => {
             init_logging(json);
-            let seg = match method {
-                MethodArg::Uniform => "uniform margin",
-                _ => "margin",
+            let segments: &[&str] = match method {
+                MethodArg::Variable => &["margin"],
+                MethodArg::Uniform => &["uniform margin"],
+                MethodArg::Both => &["margin", "uniform margin"],
             };
-            let s = app::check(&run_dir, &ensemble, seg, None)?;
+            let mut all = Vec::new();
+            for seg in segments {
+                all.push(app::check(&run_dir, &ensemble, seg, None)?);
+            }
             if json {
-                println!("{}", serde_json::to_string_pretty(&s)?);
+                // One method: the summary; both: an array of the two (variable first).
+                match all.as_slice() {
+                    [one] => println!("{}", serde_json::to_string_pretty(one)?),
+                    _ => println!("{}", serde_json::to_string_pretty(&all)?),
+                }
             } else {
-                println!(
-                    "risk of '{}' in {} under {} ({} members): {:.4} (Wilson 95 % upper {:.4}){}",
-                    s.segment,
-                    s.run_dir.display(),
-                    s.ensemble.display(),
-                    s.members,
-                    s.risk,
-                    s.risk_upper_95,
-                    s.alpha.map(|a| format!("; tolerance α = {a}")).unwrap_or_default()
-                );
+                for s in &all {
+                    println!(
+                        "risk of '{}' in {} under {} ({} members): {:.4} (Wilson 95 % upper {:.4}){}",
+                        s.segment,
+                        s.run_dir.display(),
+                        s.ensemble.display(),
+                        s.members,
+                        s.risk,
+                        s.risk_upper_95,
+                        s.alpha.map(|a| format!("; tolerance α = {a}")).unwrap_or_default()
+                    );
+                }
             }
             Ok(())
         }
