@@ -260,12 +260,31 @@ pub struct HitTest<'a> {
     pub offsets: &'a [Vector3],
     /// max |o| over the offsets.
     pub offset_radius: f64,
+    /// Per axis, min and max of o/h over the offsets (voxel units; for the shift tables).
+    offset_span: [(f64, f64); 3],
     /// Half diagonal of a tumor voxel (+ the corner offset when sampling corners).
     pub slack: f64,
     pub tumor: &'a TumorLookup<'a>,
     /// Consult the bricks' shift tables (always on outside tests; a test turns it off to
     /// compare with the voxel-by-voxel search).
     pub use_shift_tables: bool,
+}
+
+impl<'a> HitTest<'a> {
+    /// The test for voxel samples at `offsets` against `tumor`, `slack` as documented above.
+    pub fn new(tumor: &'a TumorLookup<'a>, offsets: &'a [Vector3], slack: f64) -> Self {
+        let inv = 1.0 / tumor.spacing_mm;
+        let offset_span = [0, 1, 2].map(|a| offsets.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), o| (l.min(o[a] * inv), h.max(o[a] * inv))));
+        Self {
+            bits: bitset(tumor.tumor),
+            offsets,
+            offset_radius: offsets.iter().map(|o| o.norm()).fold(0.0, f64::max),
+            offset_span,
+            slack,
+            tumor,
+            use_shift_tables: true,
+        }
+    }
 }
 
 /// The mask as a bit set (bit v of word v/64).
@@ -331,7 +350,7 @@ impl HitTest<'_> {
         let eps = lin * (b.radius + self.offset_radius) * inv + 1e-7;
         let (mut lo, mut hi) = ([0i32; 3], [0i32; 3]);
         for a in 0..3 {
-            let (o_lo, o_hi) = self.offsets.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), o| (l.min(o[a] * inv), h.max(o[a] * inv)));
+            let (o_lo, o_hi) = self.offset_span[a];
             let f_lo = v[a] * inv + 0.5 + o_lo - eps;
             let f_hi = v[a] * inv + 0.5 + o_hi + eps;
             if !(f_lo >= -(r as f64) && f_hi < (r + 1) as f64) {

@@ -148,7 +148,7 @@ fn bricks_of(roi: &Roi, voxels: &[u32]) -> Bricks {
 }
 
 fn hit_test<'a>(roi: &'a Roi, corners: bool, offsets: &'a [crate::math::Vector3], lookup: &'a crate::margin::risk::TumorLookup<'a>) -> HitTest<'a> {
-    HitTest { bits: crate::margin::bricks::bitset(&roi.tumor), offsets, offset_radius: offsets.iter().map(|o| o.norm()).fold(0.0, f64::max), slack: reach_slack(roi, corners), tumor: lookup, use_shift_tables: true }
+    HitTest::new(lookup, offsets, reach_slack(roi, corners))
 }
 
 /// Members used to estimate which shell voxels are at risk (see [`TransferBase::AtRisk`]).
@@ -270,8 +270,10 @@ pub fn grow(roi: &Roi, model: &RiskModel, method: Method, opts: &GrowOptions, pr
     let mut reach = Reach { centre: roi.bounding_ball().0, radius: -1.0, bounds: Vec::new() };
     let mut shell_bricks = bricks_of(roi, &shell0);
     reach.cover(model, &lin, shell_bricks.enclosing_radius(&reach.centre) + test.offset_radius);
-    let mut fresh_bricks = bricks_of(roi, &shell0);
-    let mut shell: Vec<Entry> = entries_of(&shell0, &fresh_bricks, &reach.bounds);
+    // The voxels added since the last scan, in bricks; `None` in the first iteration, where
+    // they are the whole shell (`shell_bricks`, not built twice).
+    let mut fresh_bricks: Option<Bricks> = None;
+    let mut shell: Vec<Entry> = entries_of(&shell0, &shell_bricks, &reach.bounds);
     let mut member_hit: Vec<Option<u32>> = vec![None; n];
     // hit_stamp[v] == iteration + 1: some member's recorded hit is v in this iteration.
     let mut hit_stamp: Vec<u32> = vec![0; state.len()];
@@ -285,12 +287,13 @@ pub fn grow(roi: &Roi, model: &RiskModel, method: Method, opts: &GrowOptions, pr
         let scan = |i: usize, bricks: &Bricks| test.first_hit(bricks, &model.affines[i], bounds[i] + slack, lin[i]).map(|h| h.1);
         // A member whose reach falls short of every new voxel cannot hit one (the search
         // would stop at its first brick; skipping it here saves the call).
-        let fresh_min = fresh_bricks.min_d();
+        let new_bricks = fresh_bricks.as_ref().unwrap_or(&shell_bricks);
+        let fresh_min = new_bricks.min_d();
         member_hit.par_iter_mut().enumerate().for_each(|(i, h)| match *h {
             Some(v) if state[v as usize] == SHELL => {}
             Some(_) => *h = scan(i, &shell_bricks),
             None if bounds[i] + slack < fresh_min => {}
-            None => *h = scan(i, &fresh_bricks),
+            None => *h = scan(i, new_bricks),
         });
         let hits = member_hit.iter().filter(|h| h.is_some()).count();
         let risk = hits as f64 / n as f64;
@@ -358,8 +361,9 @@ pub fn grow(roi: &Roi, model: &RiskModel, method: Method, opts: &GrowOptions, pr
         }
         shell_bricks.refresh();
         reach.cover(model, &lin, shell_bricks.enclosing_radius(&reach.centre) + test.offset_radius);
-        fresh_bricks = bricks_of(roi, &fresh);
-        let added = entries_of(&fresh, &fresh_bricks, &reach.bounds);
+        let added_bricks = bricks_of(roi, &fresh);
+        let added = entries_of(&fresh, &added_bricks, &reach.bounds);
+        fresh_bricks = Some(added_bricks);
         shell = merge_sorted(std::mem::take(&mut shell), added);
         row.moved = m;
         log.push(row);
@@ -573,7 +577,8 @@ mod tests {
                 }
                 // The shift tables only skip bricks that cannot hit: every member's first hit
                 // (what the growth records) and hit list equal the voxel-by-voxel search's.
-                let plain = HitTest { use_shift_tables: false, ..hit_test(&roi, corners, &offsets, &lookup) };
+                let mut plain = hit_test(&roi, corners, &offsets, &lookup);
+                plain.use_shift_tables = false;
                 for (i, a) in model.affines.iter().enumerate() {
                     let reach = bounds[i] + test.slack;
                     assert_eq!(test.first_hit(&bricks, a, reach, lin[i]), plain.first_hit(&bricks, a, reach, lin[i]), "member {i}, grow_by {grow_by}, corners {corners}");
