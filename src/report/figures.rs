@@ -143,7 +143,9 @@ pub fn risk_png(path: &Path, margins: &[GrowResult], alpha: f64) -> Result<(), O
         .map_err(|e| perr(path, e))?;
     if text {
         a.label(format!("tolerance α = {alpha}")).legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RGBColor(200, 40, 40).stroke_width(2)));
-        chart.configure_series_labels().background_style(WHITE.mix(0.9)).border_style(BLACK).draw().map_err(|e| perr(path, e))?;
+        // Upper right: the curves fall from the upper left and end at α on the right, where
+        // the default (middle right) legend covered the variable margin's last iterations.
+        chart.configure_series_labels().position(SeriesLabelPosition::UpperRight).background_style(WHITE.mix(0.9)).border_style(BLACK).draw().map_err(|e| perr(path, e))?;
     }
     root.present().map_err(|e| perr(path, e))
 }
