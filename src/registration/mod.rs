@@ -182,6 +182,78 @@ mod tests {
         }
     }
 
+    /// Brute force over every triangle, ties to the highest index (parry's BVH reports
+    /// whichever tied face its traversal meets first); `face`: use that face's normal
+    /// instead of the distance gradient.
+    struct Brute {
+        tris: Vec<[Point3; 3]>,
+        normals: Vec<crate::math::Vector3>,
+        face: bool,
+    }
+    impl Target for Brute {
+        fn closest(&self, p: &Point3) -> (Point3, crate::math::Vector3) {
+            let (mut bd, mut bt, mut bq) = (f64::INFINITY, 0, *p);
+            for (t, [a, b, c]) in self.tris.iter().enumerate() {
+                let q = grid::closest_on_triangle(p, a, b, c);
+                let d = (p - q).norm_squared();
+                if d <= bd {
+                    (bd, bt, bq) = (d, t, q);
+                }
+            }
+            let n = if self.face { self.normals[bt] } else { target::distance_gradient(p, &bq, &self.normals[bt]) };
+            (bq, n)
+        }
+        fn size(&self) -> usize {
+            0
+        }
+    }
+
+    #[test]
+    fn the_ensemble_does_not_depend_on_which_tied_face_the_search_reports() {
+        let s = surface();
+        let swab = simulate_swab(s, &SwabOptions::default(), 3).unwrap();
+        let truth = swab.robot_from_image.inverse();
+        let img: Vec<Point3> = swab.points_robot.iter().step_by(4).map(|p| truth * p).collect();
+        let tris: Vec<[Point3; 3]> = (0..s.triangles.len()).map(|t| s.triangle(t)).collect();
+        let normals = (0..s.triangles.len()).map(|t| s.unit_face_normal(t)).collect();
+        let mut brute = Brute { tris, normals, face: false };
+        let parry = MeshTarget::new(s).unwrap();
+        let opts = EnsembleOptions { n_registrations: 6, ..Default::default() };
+        let icp_opts = IcpOptions::default();
+        let c = centroid(&img);
+        let max_gap = |a: &Ensemble, b: &Ensemble| a.members.iter().zip(&b.members).map(|(x, y)| (x.error * c - y.error * c).norm()).fold(0.0, f64::max);
+        let a = ensemble::run(&img, &parry, &opts, &icp_opts, 1.0, 9, true, None).unwrap();
+        let b = ensemble::run(&img, &brute, &opts, &icp_opts, 1.0, 9, true, None).unwrap();
+        // Two searches, two tie rules, two closest-point formulas: the same members to rounding.
+        assert!(max_gap(&a, &b) < 1e-9, "gradient normal: members {} mm apart", max_gap(&a, &b));
+        for (x, y) in a.members.iter().zip(&b.members) {
+            assert_eq!(x.iterations, y.iterations);
+        }
+        // With face normals the tie rule shows: members move apart (the test meets ties).
+        struct Face<'a>(&'a MeshTarget, &'a crate::mesh::TriMesh);
+        impl Target for Face<'_> {
+            fn closest(&self, p: &Point3) -> (Point3, crate::math::Vector3) {
+                let (q, _) = self.0.closest(p);
+                // parry's face: the lowest-index triangle containing q (parry's own pick is
+                // not exposed here; any fixed rule differs from the brute force's highest).
+                let t = (0..self.1.triangles.len())
+                    .find(|&t| {
+                        let [a, b, c] = self.1.triangle(t);
+                        (grid::closest_on_triangle(p, &a, &b, &c) - q).norm() < 1e-9
+                    })
+                    .unwrap_or(0);
+                (q, self.1.unit_face_normal(t))
+            }
+            fn size(&self) -> usize {
+                0
+            }
+        }
+        brute.face = true;
+        let a = ensemble::run(&img, &Face(&parry, s), &opts, &icp_opts, 1.0, 9, true, None).unwrap();
+        let b = ensemble::run(&img, &brute, &opts, &icp_opts, 1.0, 9, true, None).unwrap();
+        assert!(max_gap(&a, &b) > 1e-4, "face normals: members only {} mm apart", max_gap(&a, &b));
+    }
+
     #[test]
     fn serial_and_parallel_ensembles_agree_bit_for_bit_and_csv_round_trips() {
         let s = surface();

@@ -23,6 +23,22 @@ pub trait Target: Sync {
     fn size(&self) -> usize;
 }
 
+/// The normal point-to-plane ICP uses at closest point q (on face `face_normal`'s triangle)
+/// of p: the unit direction q → p, the gradient of the distance to the mesh, or the face
+/// normal when p lies on the surface. Inside a face the two agree; at an edge or a vertex the
+/// gradient is still one vector, while a face normal would be whichever of the tied faces the
+/// search happened to report (two exact searches then give members 0.04–0.07 mm apart).
+#[inline]
+pub fn distance_gradient(p: &Point3, q: &Point3, face_normal: &Vector3) -> Vector3 {
+    let v = p - q;
+    let d = v.norm();
+    if d > 1e-9 {
+        v / d
+    } else {
+        *face_normal
+    }
+}
+
 /// The initial [`Target::closest_hinted`] state: nothing known.
 pub const NO_HINT: u32 = u32::MAX;
 
@@ -60,7 +76,9 @@ impl Target for PointTarget {
     }
 }
 
-/// Exact closest point on a triangle mesh (point-to-plane uses its face normal).
+/// Exact closest point on a triangle mesh; the normal is the distance's gradient there
+/// ([`distance_gradient`]: the face normal inside a face, and defined at edges and vertices,
+/// where a face normal would depend on which of the tied faces the search reports).
 pub struct MeshTarget {
     mesh: parry3d_f64::shape::TriMesh,
     normals: Vec<Vector3>,
@@ -110,7 +128,7 @@ impl Target for MeshTarget {
     #[inline]
     fn closest(&self, p: &Point3) -> (Point3, Vector3) {
         let (tri, q) = self.closest_anywhere(p);
-        (q, self.normals[tri as usize])
+        (q, distance_gradient(p, &q, &self.normals[tri as usize]))
     }
 
     /// Warm start: the distance to the hinted triangle (last iteration's answer) bounds the
@@ -125,12 +143,12 @@ impl Target for MeshTarget {
             let d = (self.mesh.triangle(*hint).project_local_point_and_get_feature(p).0.point - p).norm();
             if let Some((t, q)) = self.closest_within(p, d * (1.0 + 1e-9) + 1e-12) {
                 *hint = t;
-                return (q, self.normals[t as usize]);
+                return (q, distance_gradient(p, &q, &self.normals[t as usize]));
             }
         }
         let (tri, q) = self.closest_anywhere(p);
         *hint = tri;
-        (q, self.normals[tri as usize])
+        (q, distance_gradient(p, &q, &self.normals[tri as usize]))
     }
     fn size(&self) -> usize {
         self.n_vertices
