@@ -23,8 +23,8 @@ registration:
     count: null
     fraction: null
   ensemble_grid_mm: null       # point_to_plane ensemble: O(1) signed-distance grid cell in mm, e.g. 1.0
-                               # (~40x faster; members differ ~0.07 mm RMS, spread ~3 % smaller:
-                               # a margin grown on it for alpha 0.01 has 1.3 % risk under the
+                               # (~40x faster; members differ ~0.07 mm RMS, spread ~2 % smaller:
+                               # a margin grown on it for alpha 0.01 has 1.2 % risk under the
                                # exact ensemble; null: exact search)
 ensemble:
   n_registrations: 2000        # Nr, [1, 1000000]
