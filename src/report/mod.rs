@@ -147,6 +147,11 @@ pub fn notes(reg: &RegistrationSummary, config: &Config) -> Vec<String> {
             if reg.wrong_fits_excluded { "EXCLUDED from" } else { "kept in (conservative)" }
         ));
     }
+    if let (crate::registration::IcpMetric::PointToPlane, Some(h)) = (reg.metric, config.registration.ensemble_grid_mm) {
+        n.push(format!(
+            "the ensemble used the approximate {h} mm distance grid (registration.ensemble_grid_mm), which under-reports the positive-margin risk: on the built-in phantom a margin grown on it for α = 0.01 has a 1.2 % risk under the exact ensemble. Rerun without it (ensemble_grid_mm: null) for the margin you cut by."
+        ));
+    }
     if reg.members_converged < reg.members {
         n.push(format!("{} of {} members did not converge within {} ICP iterations.", reg.members - reg.members_converged, reg.members, config.registration.icp.max_iterations));
     }

@@ -92,6 +92,17 @@ impl Progress for Counter {
 }
 
 /// Run one computation (on a worker thread).
+/// The service's success message: the summary, then every note the planning report would
+/// carry (an approximate ensemble, wrong fits, non-convergence), so the console sees them too.
+fn response_message(summary: &str, notes: &[String]) -> String {
+    let mut m = summary.to_string();
+    for n in notes {
+        m.push_str("; note: ");
+        m.push_str(n);
+    }
+    m
+}
+
 pub fn compute(base: &PlanBase, swab_robot: Vec<Point3>, alpha: f64, nr: usize, methods: Methods, seed: u64, frame: &str, image_frame: &str, stamp_ns: i64, progress: Arc<AtomicU64>) -> Result<ComputeOutputs, String> {
     let start = Instant::now();
     let mut config = base.config.clone();
@@ -136,7 +147,7 @@ pub fn compute(base: &PlanBase, swab_robot: Vec<Point3>, alpha: f64, nr: usize, 
     Ok(ComputeOutputs {
         response: ComputeMarginResponse {
             success: true,
-            message: format!("{} margin: risk {:.4} (alpha {alpha}) from {} swab points, Nr {nr}", first_metrics.method, first_metrics.risk, swab_copy.len()),
+            message: response_message(&format!("{} margin: risk {:.4} (alpha {alpha}) from {} swab points, Nr {nr}", first_metrics.method, first_metrics.risk, swab_copy.len()), &crate::report::notes(&result.registration, &config)),
             overall_risk: first_metrics.risk,
             overall_risk_upper: first_metrics.risk_upper_95,
             margin_volume_cm3: first_metrics.margin_volume_cm3,
@@ -327,3 +338,26 @@ pub struct RunOptions {
 
 pub mod dds;
 pub mod tools;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The service answer carries the planning report's notes: the exact ensemble's none,
+    /// the approximate grid's caveat.
+    #[test]
+    fn the_service_message_carries_the_report_notes() {
+        let case = Case::phantom(&TumorPlacement::default(), 1, Config::default().surface.smoothing_iterations).unwrap();
+        let swab = simulate_swab(&case.surface, &SwabOptions::default(), 1).unwrap();
+        let caveat = "under-reports the positive-margin risk";
+        for grid in [None, Some(1.0)] {
+            let mut config = Config::default();
+            config.registration.ensemble_grid_mm = grid;
+            let base = PlanBase { case: case.clone(), guess: swab.initial_guess, config };
+            let out = compute(&base, swab.points_robot.clone(), 0.1, 200, Methods::Variable, 3, "psm1", "image", 1, Arc::new(AtomicU64::new(0))).unwrap();
+            let m = &out.response.message;
+            assert!(out.response.success && m.starts_with("variable margin: risk"), "{m}");
+            assert_eq!(m.contains(caveat), grid.is_some(), "{m}");
+        }
+    }
+}
