@@ -267,3 +267,24 @@ fn soak_at_1khz_with_faults_keeps_every_sample_and_flat_memory() {
     assert!(slope < 1024.0, "RSS grows by {slope:.0} KiB per computation: {rss:?}");
     assert_eq!(r["final_compute"]["success"], true, "{}", r["final_compute"]);
 }
+
+/// `--help`, `--version` and a mistyped option answer and exit without starting the node
+/// (in a namespace all the same: a regression would otherwise start DDS discovery here).
+#[test]
+fn help_version_and_unknown_options_do_not_start_the_node() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let node = env!("CARGO_BIN_EXE_safemargin_node");
+    let run = |args: &[&str]| {
+        Command::new(root.join("launch_scripts/netns.sh")).arg("timeout").arg("20").arg(node).args(args).output().expect("run the node binary in a network namespace")
+    };
+    let help = run(&["--help"]);
+    let text = String::from_utf8_lossy(&help.stdout);
+    assert!(help.status.success() && text.contains("usage:") && text.contains("call compute_margin"), "{help:?}");
+    let v = run(&["--version"]);
+    assert!(v.status.success() && String::from_utf8_lossy(&v.stdout).starts_with("safemargin_node "), "{v:?}");
+    let bad = run(&["--replya", "bags/phantom_swab"]);
+    let err = String::from_utf8_lossy(&bad.stderr);
+    // Exit 1 from the node itself, not 124 from `timeout` (which would mean it started).
+    assert_eq!(bad.status.code(), Some(1), "{err}");
+    assert!(err.contains("unknown node option '--replya'") && !err.contains("on domain"), "{err}");
+}

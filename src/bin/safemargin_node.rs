@@ -30,8 +30,51 @@ fn flag<T: std::str::FromStr>(rest: &[String], name: &str) -> Result<Option<T>, 
     }
 }
 
+const USAGE: &str = "\
+safemargin_node: the safemargin ROS 2 node, and small DDS tools for scripts
+
+usage:
+  safemargin_node [--replay BAG] [--rate R] [--ros-args -r __ns:=NS -r __node:=NAME -r from:=to -p k:=v --params-file F]
+  safemargin_node call start_swab|stop_swab|clear_swab [--node /safemargin] [--timeout S]
+  safemargin_node call compute_margin [--alpha A] [--nr N] [--method M] [--seed S] [--node /safemargin] [--timeout S]
+  safemargin_node latched [--node /safemargin] [--timeout S]
+  safemargin_node status [--node /safemargin] [--timeout S]
+  safemargin_node inject [--topic /PSM1/measured_cp] [--frame PSM1_base] [--oversized]
+  safemargin_node --help | --version
+
+Parameters, topics and services: see the README's \"ROS 2 node\" section.
+DDS discovery uses multicast: run it where that is allowed (launch_scripts/netns.sh gives a
+private loopback-only namespace).";
+
+/// The node's own options (everything else must come after `--ros-args`): flags that take a
+/// value, and the value-less ones.
+const NODE_FLAGS: [&str; 2] = ["--replay", "--rate"];
+
+/// Refuse anything in `rest` the node does not know, before any DDS traffic.
+fn check_node_options(rest: &[String]) -> Result<(), String> {
+    let mut i = 0;
+    while i < rest.len() {
+        let a = rest[i].as_str();
+        if NODE_FLAGS.contains(&a) {
+            i += 2;
+            continue;
+        }
+        return Err(format!("unknown node option '{a}' (node options: --replay BAG, --rate R; ROS arguments go after --ros-args; tools: call, latched, status, inject; see --help)"));
+    }
+    Ok(())
+}
+
 fn run() -> Result<(), String> {
     let args: Vec<String> = std::env::args().skip(1).collect();
+    let ros_start = args.iter().position(|a| a == "--ros-args").unwrap_or(args.len());
+    if args[..ros_start].iter().any(|a| a == "--help" || a == "-h") {
+        println!("{USAGE}");
+        return Ok(());
+    }
+    if args[..ros_start].iter().any(|a| a == "--version" || a == "-V") {
+        println!("safemargin_node {}", env!("CARGO_PKG_VERSION"));
+        return Ok(());
+    }
     let ra = parse_ros_args(&args).map_err(|e| e.to_string())?;
     let rest = &ra.rest;
     let filter = tracing_subscriber::EnvFilter::try_from_env("SAFEMARGIN_LOG").unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,rustdds=error,ros2_client=error"));
@@ -77,6 +120,7 @@ fn run() -> Result<(), String> {
         }
         Some(other) if !other.starts_with("--") => Err(format!("unknown command '{other}' (call, latched, or node options)")),
         _ => {
+            check_node_options(rest)?;
             let node_name = ra.node_name.clone().unwrap_or_else(|| "safemargin".into());
             let params = load_params(&ra.params_files, &ra.params, &node_name).map_err(|e| e.to_string())?;
             let base_dir = ra.params_files.last().and_then(|p| p.parent()).map(PathBuf::from);
