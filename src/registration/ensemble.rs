@@ -17,7 +17,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{InputError, OutputError, RegistrationError};
 use crate::math::{iso_from_matrix, rigid_about, Iso3, Matrix4, Point3, Vector3};
-use crate::registration::icp::{icp, IcpOptions};
+use crate::registration::icp::{icp_batch, IcpOptions};
 use crate::registration::target::Target;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -100,9 +100,15 @@ pub fn member_start(i: usize, swab_image: &[Point3], center: &Point3, opts: &Ens
     Ok((perturbed, p, params))
 }
 
+/// Members registered together in lockstep ([`icp_batch`]): consecutive closest-point
+/// queries then land near each other on the surface: the exact ensemble 8 % faster (Nr 5000:
+/// 11.9–12.5 s against 12.9–13.8 s one member at a time); 16 and 64 no better than 32.
+const LOCKSTEP: usize = 32;
+
+/// Members `indices`, registered in lockstep.
 #[allow(clippy::too_many_arguments)]
-fn run_member<T: Target + ?Sized>(
-    i: usize,
+fn run_members<T: Target + ?Sized>(
+    indices: &[usize],
     swab_image: &[Point3],
     center: &Point3,
     target: &T,
@@ -110,18 +116,29 @@ fn run_member<T: Target + ?Sized>(
     icp_opts: &IcpOptions,
     seed: u64,
     expected_rmse: f64,
-) -> Result<Member, RegistrationError> {
-    let (perturbed, p, params) = member_start(i, swab_image, center, opts, seed)?;
-    let g = icp(&perturbed, target, &Iso3::identity(), icp_opts)?;
-    let error = g.transform * p;
-    Ok(Member {
-        error,
-        perturbation: params,
-        rmse_mm: g.rmse_mm,
-        iterations: g.iterations,
-        converged: g.converged,
-        wrong_fit: g.rmse_mm > opts.wrong_fit_factor * expected_rmse,
-    })
+) -> Vec<Result<Member, RegistrationError>> {
+    let starts: Result<Vec<_>, _> = indices.iter().map(|&i| member_start(i, swab_image, center, opts, seed)).collect();
+    let starts = match starts {
+        Ok(s) => s,
+        Err(e) => return vec![Err(e)],
+    };
+    let sources: Vec<Vec<Point3>> = starts.iter().map(|(pts, _, _)| pts.clone()).collect();
+    let fits = icp_batch(&sources, target, &Iso3::identity(), icp_opts);
+    starts
+        .iter()
+        .zip(fits)
+        .map(|((_, p, params), g)| {
+            let g = g?;
+            Ok(Member {
+                error: g.transform * p,
+                perturbation: *params,
+                rmse_mm: g.rmse_mm,
+                iterations: g.iterations,
+                converged: g.converged,
+                wrong_fit: g.rmse_mm > opts.wrong_fit_factor * expected_rmse,
+            })
+        })
+        .collect()
 }
 
 /// Run the ensemble on the swab already mapped into the image frame by the nominal
@@ -140,17 +157,18 @@ pub fn run<T: Target + ?Sized>(
 ) -> Result<Ensemble, RegistrationError> {
     let center = super::centroid(swab_image);
     let expected = (nominal_rmse_mm.powi(2) + opts.noise_sd_mm.powi(2)).sqrt();
-    let one = |i: usize| {
-        let r = run_member(i, swab_image, &center, target, opts, icp_opts, seed, expected);
+    let batch = |indices: &[usize]| {
+        let r = run_members(indices, swab_image, &center, target, opts, icp_opts, seed, expected);
         if let Some(p) = progress {
-            p();
+            indices.iter().for_each(|_| p());
         }
         r
     };
+    let indices: Vec<usize> = (0..opts.n_registrations).collect();
     let members: Result<Vec<Member>, _> = if parallel {
-        (0..opts.n_registrations).into_par_iter().map(one).collect()
+        indices.par_chunks(LOCKSTEP).flat_map_iter(batch).collect()
     } else {
-        (0..opts.n_registrations).map(one).collect()
+        indices.chunks(LOCKSTEP).flat_map(batch).collect()
     };
     Ok(Ensemble { members: members? })
 }

@@ -109,61 +109,149 @@ fn rotation_from_cross_covariance(h: &Matrix3) -> Option<UnitQuat> {
     Some(UnitQuat::from_matrix(&r))
 }
 
-/// Run ICP from `init` (`target_from_source`). Generic over the target so that a concrete
-/// target (the ensemble's grid) is called without dynamic dispatch; `dyn Target` works too.
-pub fn icp<T: Target + ?Sized>(source: &[Point3], target: &T, init: &Iso3, opts: &IcpOptions) -> Result<IcpResult, RegistrationError> {
-    let mut t = *init;
-    let mut moved = vec![Point3::origin(); source.len()];
-    let mut matched = vec![Point3::origin(); source.len()];
-    let mut normals = vec![Vector3::zeros(); source.len()];
-    let mut hints = vec![NO_HINT; source.len()];
-    let mut rmse = f64::INFINITY;
-    let mut prev_rmse;
-    let mut inliers = 0;
-    let max_d2 = opts.max_correspondence_mm.map_or(f64::INFINITY, |d| d * d);
-    let tol_rmse = opts.rmse_tolerance();
-    for it in 1..=opts.max_iterations {
-        // Correspondences (the dominant cost).
-        let mut sse = 0.0;
-        inliers = 0;
-        // The rotation as a matrix once per iteration: 9 multiply-adds per point, not a
-        // quaternion rotation.
-        let (rm, tv) = (t.rotation.to_rotation_matrix().into_inner(), t.translation.vector);
-        for (p, hint) in source.iter().zip(&mut hints) {
-            let x = Point3::from(rm * p.coords + tv);
-            let (q, n) = target.closest_hinted(&x, hint);
-            let d2 = (x - q).norm_squared();
-            sse += d2;
-            if d2 <= max_d2 {
-                moved[inliers] = x;
-                matched[inliers] = q;
-                normals[inliers] = n;
-                inliers += 1;
-            }
+/// One registration between correspondence passes: what [`icp`] keeps from one iteration to
+/// the next. [`icp`] drives one; [`icp_batch`] drives several in lockstep, point by point.
+struct Run {
+    t: Iso3,
+    moved: Vec<Point3>,
+    matched: Vec<Point3>,
+    normals: Vec<Vector3>,
+    hints: Vec<u32>,
+    rmse: f64,
+    sse: f64,
+    inliers: usize,
+    rm: Matrix3,
+    tv: Vector3,
+}
+
+impl Run {
+    fn new(n: usize, init: &Iso3) -> Self {
+        Self {
+            t: *init,
+            moved: vec![Point3::origin(); n],
+            matched: vec![Point3::origin(); n],
+            normals: vec![Vector3::zeros(); n],
+            hints: vec![NO_HINT; n],
+            rmse: f64::INFINITY,
+            sse: 0.0,
+            inliers: 0,
+            rm: Matrix3::identity(),
+            tv: Vector3::zeros(),
         }
-        prev_rmse = rmse;
-        rmse = (sse / source.len() as f64).sqrt();
+    }
+
+    /// Start a correspondence pass. The rotation as a matrix once per iteration: 9
+    /// multiply-adds per point, not a quaternion rotation.
+    #[inline]
+    fn begin(&mut self) {
+        self.sse = 0.0;
+        self.inliers = 0;
+        (self.rm, self.tv) = (self.t.rotation.to_rotation_matrix().into_inner(), self.t.translation.vector);
+    }
+
+    /// Source point `j` (the dominant cost: the closest-point query).
+    #[inline]
+    fn correspond<T: Target + ?Sized>(&mut self, j: usize, p: &Point3, target: &T, max_d2: f64) {
+        let x = Point3::from(self.rm * p.coords + self.tv);
+        let (q, n) = target.closest_hinted(&x, &mut self.hints[j]);
+        let d2 = (x - q).norm_squared();
+        self.sse += d2;
+        if d2 <= max_d2 {
+            self.moved[self.inliers] = x;
+            self.matched[self.inliers] = q;
+            self.normals[self.inliers] = n;
+            self.inliers += 1;
+        }
+    }
+
+    /// End iteration `it` over `n` source points: the result when ICP stops here.
+    fn finish(&mut self, it: usize, n: usize, opts: &IcpOptions, tol_rmse: f64) -> Option<Result<IcpResult, RegistrationError>> {
+        let prev_rmse = self.rmse;
+        self.rmse = (self.sse / n as f64).sqrt();
+        let (rmse, inliers) = (self.rmse, self.inliers);
         if (prev_rmse - rmse).abs() <= tol_rmse * rmse {
-            return Ok(IcpResult { transform: t, rmse_mm: rmse, iterations: it, converged: true, inliers });
+            return Some(Ok(IcpResult { transform: self.t, rmse_mm: rmse, iterations: it, converged: true, inliers }));
         }
         if inliers < 6 {
-            return Ok(IcpResult { transform: t, rmse_mm: rmse, iterations: it, converged: false, inliers });
+            return Some(Ok(IcpResult { transform: self.t, rmse_mm: rmse, iterations: it, converged: false, inliers }));
         }
         let delta = match opts.metric {
-            IcpMetric::PointToPoint => kabsch(&moved[..inliers], &matched[..inliers]),
-            IcpMetric::PointToPlane => point_to_plane_step(&moved[..inliers], &matched[..inliers], &normals[..inliers]),
-        }
-        .ok_or(RegistrationError::Diverged)?;
-        t = delta * t;
-        if !t.translation.vector.iter().all(|v| v.is_finite()) {
-            return Err(RegistrationError::Diverged);
+            IcpMetric::PointToPoint => kabsch(&self.moved[..inliers], &self.matched[..inliers]),
+            IcpMetric::PointToPlane => point_to_plane_step(&self.moved[..inliers], &self.matched[..inliers], &self.normals[..inliers]),
+        };
+        let Some(delta) = delta else { return Some(Err(RegistrationError::Diverged)) };
+        self.t = delta * self.t;
+        if !self.t.translation.vector.iter().all(|v| v.is_finite()) {
+            return Some(Err(RegistrationError::Diverged));
         }
         let (ang, tr) = (delta.rotation.angle(), delta.translation.vector.norm());
         if ang < opts.tol_rotation_rad && tr < opts.tol_translation_mm {
-            return Ok(IcpResult { transform: t, rmse_mm: rmse, iterations: it, converged: true, inliers });
+            return Some(Ok(IcpResult { transform: self.t, rmse_mm: rmse, iterations: it, converged: true, inliers }));
+        }
+        None
+    }
+
+    /// The result after the last allowed iteration.
+    fn capped(&self, opts: &IcpOptions) -> IcpResult {
+        IcpResult { transform: self.t, rmse_mm: self.rmse, iterations: opts.max_iterations, converged: false, inliers: self.inliers }
+    }
+}
+
+/// Run ICP from `init` (`target_from_source`). Generic over the target so that a concrete
+/// target (the ensemble's grid) is called without dynamic dispatch; `dyn Target` works too.
+pub fn icp<T: Target + ?Sized>(source: &[Point3], target: &T, init: &Iso3, opts: &IcpOptions) -> Result<IcpResult, RegistrationError> {
+    let mut run = Run::new(source.len(), init);
+    let max_d2 = opts.max_correspondence_mm.map_or(f64::INFINITY, |d| d * d);
+    let tol_rmse = opts.rmse_tolerance();
+    for it in 1..=opts.max_iterations {
+        run.begin();
+        for (j, p) in source.iter().enumerate() {
+            run.correspond(j, p, target, max_d2);
+        }
+        if let Some(r) = run.finish(it, source.len(), opts, tol_rmse) {
+            return r;
         }
     }
-    Ok(IcpResult { transform: t, rmse_mm: rmse, iterations: opts.max_iterations, converged: false, inliers })
+    Ok(run.capped(opts))
+}
+
+/// [`icp`] for several sources of the same length at once, in lockstep: each iteration
+/// queries source point j of every registration still running before point j + 1, so
+/// consecutive queries land near each other on the surface (the ensemble's members are the
+/// same swab, moved and re-noised) and the search's nodes stay in cache. Each registration
+/// does exactly the arithmetic of [`icp`] in the same order: the same results bit for bit
+/// (a test compares them).
+pub fn icp_batch<T: Target + ?Sized>(sources: &[Vec<Point3>], target: &T, init: &Iso3, opts: &IcpOptions) -> Vec<Result<IcpResult, RegistrationError>> {
+    let n = sources.first().map_or(0, Vec::len);
+    if sources.iter().any(|s| s.len() != n) {
+        // Not the ensemble's case; no lockstep for sources of different lengths.
+        return sources.iter().map(|s| icp(s, target, init, opts)).collect();
+    }
+    let max_d2 = opts.max_correspondence_mm.map_or(f64::INFINITY, |d| d * d);
+    let tol_rmse = opts.rmse_tolerance();
+    let mut runs: Vec<Run> = sources.iter().map(|_| Run::new(n, init)).collect();
+    let mut results: Vec<Option<Result<IcpResult, RegistrationError>>> = sources.iter().map(|_| None).collect();
+    let mut active: Vec<usize> = (0..sources.len()).collect();
+    for it in 1..=opts.max_iterations {
+        if active.is_empty() {
+            break;
+        }
+        for &k in &active {
+            runs[k].begin();
+        }
+        // Point-major on purpose: j indexes every running source.
+        #[allow(clippy::needless_range_loop)]
+        for j in 0..n {
+            for &k in &active {
+                runs[k].correspond(j, &sources[k][j], target, max_d2);
+            }
+        }
+        for &k in &active {
+            results[k] = runs[k].finish(it, n, opts, tol_rmse);
+        }
+        active.retain(|&k| results[k].is_none());
+    }
+    results.into_iter().zip(&runs).map(|(r, run)| r.unwrap_or_else(|| Ok(run.capped(opts)))).collect()
 }
 
 /// One Gauss–Newton step of point-to-plane ICP: minimise Σ ((R x + t − q)·n)² with R ≈ I + [ω]×.

@@ -255,6 +255,29 @@ mod tests {
     }
 
     #[test]
+    fn lockstep_ensemble_equals_one_registration_at_a_time_bit_for_bit() {
+        let s = surface();
+        let swab = simulate_swab(s, &SwabOptions::default(), 3).unwrap();
+        let truth = swab.robot_from_image.inverse();
+        let img: Vec<Point3> = swab.points_robot.iter().map(|p| truth * p).collect();
+        let target = MeshTarget::new(s).unwrap();
+        // 40 members: one full lockstep batch and a partial one; members stop at different
+        // iterations, so the batch runs with fewer and fewer of them.
+        let opts = EnsembleOptions { n_registrations: 40, ..Default::default() };
+        let icp_opts = IcpOptions::default();
+        let e = ensemble::run(&img, &target, &opts, &icp_opts, 1.0, 21, true, None).unwrap();
+        let c = centroid(&img);
+        let mut iterations = std::collections::BTreeSet::new();
+        for (i, m) in e.members.iter().enumerate() {
+            let (pts, p, _) = ensemble::member_start(i, &img, &c, &opts, 21).unwrap();
+            let g = icp(&pts, &target, &Iso3::identity(), &icp_opts).unwrap();
+            assert_eq!((m.error, m.rmse_mm, m.iterations, m.converged), (g.transform * p, g.rmse_mm, g.iterations, g.converged), "member {i}");
+            iterations.insert(g.iterations);
+        }
+        assert!(iterations.len() > 1, "members stopped at different iterations: {iterations:?}");
+    }
+
+    #[test]
     fn serial_and_parallel_ensembles_agree_bit_for_bit_and_csv_round_trips() {
         let s = surface();
         let swab = simulate_swab(s, &SwabOptions::default(), 3).unwrap();
