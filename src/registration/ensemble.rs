@@ -122,12 +122,12 @@ fn run_members<T: Target + ?Sized>(
         Ok(s) => s,
         Err(e) => return vec![Err(e)],
     };
-    let sources: Vec<Vec<Point3>> = starts.iter().map(|(pts, _, _)| pts.clone()).collect();
+    let (sources, moves): (Vec<Vec<Point3>>, Vec<(Iso3, [f64; 6])>) = starts.into_iter().map(|(pts, p, params)| (pts, (p, params))).unzip();
     let fits = icp_batch(&sources, target, &Iso3::identity(), icp_opts);
-    starts
+    moves
         .iter()
         .zip(fits)
-        .map(|((_, p, params), g)| {
+        .map(|((p, params), g)| {
             let g = g?;
             Ok(Member {
                 error: g.transform * p,

@@ -105,6 +105,13 @@ mod tests {
         })
     }
 
+    /// The default simulated swab (seed 3), mapped into the image frame by the truth.
+    fn swab_image(s: &crate::mesh::TriMesh) -> Vec<Point3> {
+        let swab = simulate_swab(s, &SwabOptions::default(), 3).unwrap();
+        let truth = swab.robot_from_image.inverse();
+        swab.points_robot.iter().map(|p| truth * p).collect()
+    }
+
     fn error_at(e: &Iso3, p: &Point3) -> f64 {
         (e * p - p).norm()
     }
@@ -161,9 +168,7 @@ mod tests {
     #[test]
     fn warm_started_exact_search_gives_the_cold_search_ensemble_bit_for_bit() {
         let s = surface();
-        let swab = simulate_swab(s, &SwabOptions::default(), 3).unwrap();
-        let truth = swab.robot_from_image.inverse();
-        let img: Vec<Point3> = swab.points_robot.iter().map(|p| truth * p).collect();
+        let img = swab_image(s);
         let target = MeshTarget::new(s).unwrap();
         let opts = EnsembleOptions { n_registrations: 48, ..Default::default() };
         let icp_opts = IcpOptions::default();
@@ -211,9 +216,7 @@ mod tests {
     #[test]
     fn the_ensemble_does_not_depend_on_which_tied_face_the_search_reports() {
         let s = surface();
-        let swab = simulate_swab(s, &SwabOptions::default(), 3).unwrap();
-        let truth = swab.robot_from_image.inverse();
-        let img: Vec<Point3> = swab.points_robot.iter().step_by(4).map(|p| truth * p).collect();
+        let img: Vec<Point3> = swab_image(s).into_iter().step_by(4).collect();
         let tris: Vec<[Point3; 3]> = (0..s.triangles.len()).map(|t| s.triangle(t)).collect();
         let normals = (0..s.triangles.len()).map(|t| s.unit_face_normal(t)).collect();
         let mut brute = Brute { tris, normals, face: false };
@@ -257,9 +260,7 @@ mod tests {
     #[test]
     fn lockstep_ensemble_equals_one_registration_at_a_time_bit_for_bit() {
         let s = surface();
-        let swab = simulate_swab(s, &SwabOptions::default(), 3).unwrap();
-        let truth = swab.robot_from_image.inverse();
-        let img: Vec<Point3> = swab.points_robot.iter().map(|p| truth * p).collect();
+        let img = swab_image(s);
         let target = MeshTarget::new(s).unwrap();
         // 40 members: one full lockstep batch and a partial one; members stop at different
         // iterations, so the batch runs with fewer and fewer of them.
@@ -280,9 +281,7 @@ mod tests {
     #[test]
     fn serial_and_parallel_ensembles_agree_bit_for_bit_and_csv_round_trips() {
         let s = surface();
-        let swab = simulate_swab(s, &SwabOptions::default(), 3).unwrap();
-        let truth = swab.robot_from_image.inverse();
-        let img: Vec<Point3> = swab.points_robot.iter().map(|p| truth * p).collect();
+        let img = swab_image(s);
         let target = MeshTarget::new(s).unwrap();
         let opts = EnsembleOptions { n_registrations: 24, bootstrap: true, ..Default::default() };
         let icp_opts = IcpOptions::default();
