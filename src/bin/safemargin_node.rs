@@ -1,14 +1,5 @@
 //! `safemargin_node`: the ROS 2 node (pure Rust, ros2-client, DDS), and small service /
-//! topic tools for scripts.
-//!
-//! ```text
-//! safemargin_node [--replay BAG] [--rate R] [--ros-args -r __ns:=NS -r __node:=NAME -r from:=to -p k:=v --params-file F]
-//! safemargin_node call start_swab|stop_swab|clear_swab [--node /safemargin] [--timeout S]
-//! safemargin_node call compute_margin [--alpha A] [--nr N] [--method M] [--seed S] [--node /safemargin] [--timeout S]
-//! safemargin_node latched [--node /safemargin] [--timeout S]
-//! safemargin_node status [--node /safemargin] [--timeout S]
-//! safemargin_node inject [--topic /PSM1/measured_cp] [--frame PSM1_base] [--oversized]   (fault tests)
-//! ```
+//! topic tools for scripts. Usage: [`USAGE`] (`safemargin_node --help`).
 
 #![forbid(unsafe_code)]
 

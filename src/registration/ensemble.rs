@@ -122,7 +122,7 @@ fn run_members<T: Target + ?Sized>(
         Ok(s) => s,
         Err(e) => return vec![Err(e)],
     };
-    let (sources, moves): (Vec<Vec<Point3>>, Vec<(Iso3, [f64; 6])>) = starts.into_iter().map(|(pts, p, params)| (pts, (p, params))).unzip();
+    let (sources, moves): (Vec<_>, Vec<_>) = starts.into_iter().map(|(pts, p, params)| (pts, (p, params))).unzip();
     let fits = icp_batch(&sources, target, &Iso3::identity(), icp_opts);
     moves
         .iter()

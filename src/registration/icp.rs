@@ -200,36 +200,20 @@ impl Run {
 /// Run ICP from `init` (`target_from_source`). Generic over the target so that a concrete
 /// target (the ensemble's grid) is called without dynamic dispatch; `dyn Target` works too.
 pub fn icp<T: Target + ?Sized>(source: &[Point3], target: &T, init: &Iso3, opts: &IcpOptions) -> Result<IcpResult, RegistrationError> {
-    let mut run = Run::new(source.len(), init);
-    let max_d2 = opts.max_correspondence_mm.map_or(f64::INFINITY, |d| d * d);
-    let tol_rmse = opts.rmse_tolerance();
-    for it in 1..=opts.max_iterations {
-        run.begin();
-        for (j, p) in source.iter().enumerate() {
-            run.correspond(j, p, target, max_d2);
-        }
-        if let Some(r) = run.finish(it, source.len(), opts, tol_rmse) {
-            return r;
-        }
-    }
-    Ok(run.capped(opts))
+    icp_batch(std::slice::from_ref(&source), target, init, opts).pop().unwrap_or(Err(RegistrationError::Diverged))
 }
 
-/// [`icp`] for several sources of the same length at once, in lockstep: each iteration
-/// queries source point j of every registration still running before point j + 1, so
-/// consecutive queries land near each other on the surface (the ensemble's members are the
-/// same swab, moved and re-noised) and the search's nodes stay in cache. Each registration
-/// does exactly the arithmetic of [`icp`] in the same order: the same results bit for bit
-/// (a test compares them).
-pub fn icp_batch<T: Target + ?Sized>(sources: &[Vec<Point3>], target: &T, init: &Iso3, opts: &IcpOptions) -> Vec<Result<IcpResult, RegistrationError>> {
-    let n = sources.first().map_or(0, Vec::len);
-    if sources.iter().any(|s| s.len() != n) {
-        // Not the ensemble's case; no lockstep for sources of different lengths.
-        return sources.iter().map(|s| icp(s, target, init, opts)).collect();
-    }
+/// [`icp`] for several sources at once, in lockstep: each iteration queries source point j
+/// of every registration still running before point j + 1, so consecutive queries land near
+/// each other on the surface (the ensemble's members are the same swab, moved and
+/// re-noised) and the search's nodes stay in cache. Each registration does the same
+/// arithmetic in the same order as it would alone: the same results bit for bit (a test
+/// compares them).
+pub fn icp_batch<S: AsRef<[Point3]>, T: Target + ?Sized>(sources: &[S], target: &T, init: &Iso3, opts: &IcpOptions) -> Vec<Result<IcpResult, RegistrationError>> {
     let max_d2 = opts.max_correspondence_mm.map_or(f64::INFINITY, |d| d * d);
     let tol_rmse = opts.rmse_tolerance();
-    let mut runs: Vec<Run> = sources.iter().map(|_| Run::new(n, init)).collect();
+    let longest = sources.iter().map(|s| s.as_ref().len()).max().unwrap_or(0);
+    let mut runs: Vec<Run> = sources.iter().map(|s| Run::new(s.as_ref().len(), init)).collect();
     let mut results: Vec<Option<Result<IcpResult, RegistrationError>>> = sources.iter().map(|_| None).collect();
     let mut active: Vec<usize> = (0..sources.len()).collect();
     for it in 1..=opts.max_iterations {
@@ -239,15 +223,15 @@ pub fn icp_batch<T: Target + ?Sized>(sources: &[Vec<Point3>], target: &T, init: 
         for &k in &active {
             runs[k].begin();
         }
-        // Point-major on purpose: j indexes every running source.
-        #[allow(clippy::needless_range_loop)]
-        for j in 0..n {
+        for j in 0..longest {
             for &k in &active {
-                runs[k].correspond(j, &sources[k][j], target, max_d2);
+                if let Some(p) = sources[k].as_ref().get(j) {
+                    runs[k].correspond(j, p, target, max_d2);
+                }
             }
         }
         for &k in &active {
-            results[k] = runs[k].finish(it, n, opts, tol_rmse);
+            results[k] = runs[k].finish(it, sources[k].as_ref().len(), opts, tol_rmse);
         }
         active.retain(|&k| results[k].is_none());
     }
