@@ -23,9 +23,11 @@ registration:
     count: null
     fraction: null
   ensemble_grid_mm: null       # point_to_plane ensemble: O(1) signed-distance grid cell in mm, e.g. 1.0
-                               # (~40x faster; members differ ~0.07 mm RMS, spread ~2 % smaller:
-                               # a margin grown on it for alpha 0.01 has 1.2 % risk under the
-                               # exact ensemble; null: exact search)
+                               # (~40x faster ICP; null: exact search, the bit-for-bit reference)
+  ensemble_grid_calibration: 250  # with the grid: members also registered exactly and kept; every
+                               # other member carries one of their exact-minus-grid differences,
+                               # so the risk matches the exact ensemble's within Monte-Carlo error.
+                               # 0: raw grid (spread ~2 % small, risk 13-18 % low: not for planning)
 ensemble:
   n_registrations: 2000        # Nr, [1, 1000000]
   noise_sd_mm: 1.0             # fresh N(0, sigma^2 I) noise added to every swab point

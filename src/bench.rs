@@ -57,6 +57,8 @@ pub struct BenchReport {
     pub target_points: usize,
     pub metric: String,
     pub ensemble_grid_mm: Option<f64>,
+    /// Exact registrations calibrating the grid ensemble (included in `ensemble_s`).
+    pub grid_calibration_members: Option<usize>,
     pub spacing_mm: f64,
     pub load_and_surface_s: f64,
     pub nominal_registration_s: f64,
@@ -228,6 +230,7 @@ pub fn run(config: Config, real_kidney: Option<(&Path, &str)>, write_outputs: bo
         target_points: result.registration.target_points,
         metric: config.registration.icp.metric.to_string(),
         ensemble_grid_mm: config.registration.ensemble_grid_mm,
+        grid_calibration_members: result.registration.grid_calibration.map(|c| c.members),
         spacing_mm: config.grid.spacing_mm,
         load_and_surface_s: load_s,
         nominal_registration_s: t.nominal_registration_s + t.target_s,

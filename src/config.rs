@@ -70,15 +70,20 @@ pub struct RegistrationConfig {
     /// Point-to-point only: the target vertices (randomly downsampled, reproducibly).
     pub target_points: TargetPoints,
     /// Point-to-plane ensemble: cell size (mm) of the O(1) signed-distance grid around the
-    /// swab (≈ 40× faster ICP). `null` (default) uses the exact closest point on the mesh:
-    /// the grid's members differ by ~0.07 mm RMS at the tumor and its spread is ~3 % smaller
-    /// (it would report a slightly lower risk), so it is opt-in until it is made exact.
+    /// swab (≈ 40× faster ICP). `null` (default) uses the exact closest point on the mesh.
+    /// The raw grid's members differ by ~0.07 mm RMS at the tumor and its spread is ~2 %
+    /// smaller, which under-reports the risk by 13–18 %; see `ensemble_grid_calibration`.
     pub ensemble_grid_mm: Option<f64>,
+    /// With `ensemble_grid_mm`: this many members are also registered with the exact search
+    /// and kept, and every other member carries one of their exact-minus-grid differences
+    /// (`registration::ensemble::calibrate`), so the grid's risk agrees with the exact
+    /// ensemble's within Monte-Carlo error. 0 gives the raw grid (not for planning).
+    pub ensemble_grid_calibration: usize,
 }
 
 impl Default for RegistrationConfig {
     fn default() -> Self {
-        Self { icp: IcpOptions::default(), nominal: NominalOptions::default(), target_points: TargetPoints::ALL, ensemble_grid_mm: None }
+        Self { icp: IcpOptions::default(), nominal: NominalOptions::default(), target_points: TargetPoints::ALL, ensemble_grid_mm: None, ensemble_grid_calibration: 250 }
     }
 }
 

@@ -22,6 +22,7 @@ use crate::math::{Iso3, Point3};
 use crate::mesh::{extract_surface, TriMesh};
 use crate::phantom::{PhantomCase, TumorPlacement};
 use crate::registration::target::{downsample_vertices, MeshTarget, PointTarget, Target};
+use crate::registration::ensemble::{EnsembleOptions, GridCalibration};
 use crate::registration::{ensemble, register_nominal, Ensemble, IcpMetric, Nominal};
 use crate::volume::seg::{SegmentSelector, Segmentation};
 use crate::volume::{Geometry, Mask};
@@ -202,6 +203,9 @@ pub struct RegistrationSummary {
     pub error_rms_at_tumor_mm: f64,
     /// When the ground truth is known: |E_true c − c| of the nominal registration.
     pub true_error_at_tumor_mm: Option<f64>,
+    /// When the ensemble used the distance grid: its calibration, at the tumor centre (0
+    /// members: the raw grid).
+    pub grid_calibration: Option<GridCalibration>,
 }
 
 /// Everything a run produced.
@@ -269,22 +273,36 @@ impl Plan {
     }
 
     /// II-B: the registration ensemble around the nominal registration. With point-to-plane
-    /// ICP and `ensemble_grid_mm` set, members query the O(1) nearest-triangle grid.
-    pub fn ensemble(&self, target: &dyn Target, nominal: &Nominal, progress: &dyn Progress) -> Result<Ensemble> {
+    /// ICP and `ensemble_grid_mm` set, members query the O(1) nearest-triangle grid, and the
+    /// first `ensemble_grid_calibration` of them also the exact search: the ensemble is then
+    /// the calibrated grid ensemble ([`ensemble::calibrate`]; every member exact when the
+    /// calibration covers Nr, the raw grid when it is 0), returned with its diagnostics.
+    pub fn ensemble(&self, target: &dyn Target, nominal: &Nominal, progress: &dyn Progress) -> Result<(Ensemble, Option<GridCalibration>)> {
         let swab_image: Vec<Point3> = self.swab_robot.iter().map(|p| nominal.image_from_robot * p).collect();
-        let grid = match (self.config.registration.icp.metric, self.config.registration.ensemble_grid_mm) {
+        let reg = &self.config.registration;
+        let grid = match (reg.icp.metric, reg.ensemble_grid_mm) {
             (IcpMetric::PointToPlane, Some(h)) => Some(crate::registration::grid::GridTarget::around(&self.case.surface, &swab_image, self.ensemble_reach_mm(&swab_image), h, target)?),
             _ => None,
         };
-        progress.phase("ensemble", self.config.ensemble.n_registrations as u64);
+        let (opts, icp, seed) = (&self.config.ensemble, &reg.icp, self.config.seed);
+        let calibration = grid.as_ref().map_or(0, |_| reg.ensemble_grid_calibration.min(opts.n_registrations));
+        progress.phase("ensemble", (opts.n_registrations + calibration) as u64);
         let tick = || progress.tick();
-        let (opts, icp, seed) = (&self.config.ensemble, &self.config.registration.icp, self.config.seed);
         let e = match &grid {
-            Some(g) => ensemble::run(&swab_image, g, opts, icp, nominal.fit.rmse_mm, seed, true, Some(&tick))?,
+            Some(g) => {
+                let raw = ensemble::run(&swab_image, g, opts, icp, nominal.fit.rmse_mm, seed, true, Some(&tick))?;
+                let exact = match calibration {
+                    0 => Ensemble::default(),
+                    m => ensemble::run(&swab_image, target, &EnsembleOptions { n_registrations: m, ..opts.clone() }, icp, nominal.fit.rmse_mm, seed, true, Some(&tick))?,
+                };
+                let (e, c) = ensemble::calibrate(&raw, &exact, seed, &self.case.tumor_centre());
+                progress.done();
+                return Ok((e, Some(c)));
+            }
             None => ensemble::run(&swab_image, target, opts, icp, nominal.fit.rmse_mm, seed, true, Some(&tick))?,
         };
         progress.done();
-        Ok(e)
+        Ok((e, None))
     }
 
     /// The whole pipeline.
@@ -300,7 +318,7 @@ impl Plan {
         timings.nominal_registration_s = t.elapsed().as_secs_f64();
 
         let t = Instant::now();
-        let ens = self.ensemble(target.as_ref(), &nominal, progress)?;
+        let (ens, grid_calibration) = self.ensemble(target.as_ref(), &nominal, progress)?;
         timings.ensemble_s = t.elapsed().as_secs_f64();
 
         let t = Instant::now();
@@ -351,6 +369,7 @@ impl Plan {
                 let e = nominal.image_from_robot * truth.inverse();
                 (e * c - c).norm()
             }),
+            grid_calibration,
         };
         Ok(PlanResult { nominal, ensemble: ens, registration, roi, model, margins, timings })
     }

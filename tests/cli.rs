@@ -102,18 +102,26 @@ fn demo_prints_the_comparison_and_keeps_the_tolerance() {
         assert_eq!(c["risk"].as_f64(), m["risk"].as_f64(), "{} vs {}", c["segment"], m["method"]);
     }
     assert_eq!((both[0]["segment"].as_str(), both[1]["segment"].as_str()), (Some("margin"), Some("uniform margin")));
-    // The exact run carries no grid caveat; a run on the approximate grid says so, in the
-    // terminal and in the report.
+    // The exact run carries no grid note; a run on the raw grid says it under-reports the
+    // risk, a run on the calibrated grid says how it was calibrated, in the terminal and in
+    // the report (text, JSON diagnostics, HTML).
     let caveat = "under-reports the positive-margin risk";
-    assert!(!stdout.contains(caveat) && !r["notes"].to_string().contains(caveat), "{stdout}");
-    let grid_cfg = tmp().join("grid.yaml");
-    std::fs::write(&grid_cfg, "registration:\n  ensemble_grid_mm: 1.0\n").unwrap();
-    let out3 = tmp().join("demo-grid");
-    let g = ok(&["demo", "--out", out3.to_str().unwrap(), "--nr", "400", "--alpha", "0.05", "--quiet", "--config", grid_cfg.to_str().unwrap()]);
-    assert!(g.contains("note: the ensemble used the approximate 1 mm distance grid") && g.contains(caveat), "{g}");
-    let notes = report(&out3)["notes"].to_string();
-    assert!(notes.contains(caveat), "{notes}");
-    assert!(std::fs::read_to_string(out3.join("report.html")).unwrap().contains(caveat));
+    let calibrated = "calibrated by 100 exact registrations";
+    assert!(!stdout.contains("distance grid") && !r["notes"].to_string().contains("distance grid"), "{stdout}");
+    assert!(r["registration"]["grid_calibration"].is_null());
+    for (name, calibration, note) in [("raw", 0, caveat), ("calibrated", 100, calibrated)] {
+        let grid_cfg = tmp().join(format!("grid-{name}.yaml"));
+        std::fs::write(&grid_cfg, format!("registration:\n  ensemble_grid_mm: 1.0\n  ensemble_grid_calibration: {calibration}\n")).unwrap();
+        let out3 = tmp().join(format!("demo-grid-{name}"));
+        let g = ok(&["demo", "--out", out3.to_str().unwrap(), "--nr", "400", "--alpha", "0.05", "--quiet", "--config", grid_cfg.to_str().unwrap()]);
+        assert!(g.contains("note: the ensemble used the") && g.contains(note), "{g}");
+        assert_eq!(g.contains(caveat), calibration == 0, "{g}");
+        let rep = report(&out3);
+        let notes = rep["notes"].to_string();
+        assert!(notes.contains(note), "{notes}");
+        assert_eq!(rep["registration"]["grid_calibration"]["members"].as_u64(), Some(calibration as u64), "{}", rep["registration"]);
+        assert!(std::fs::read_to_string(out3.join("report.html")).unwrap().contains(note));
+    }
 }
 
 #[test]

@@ -409,6 +409,16 @@ fn print_run(s: &app::RunSummary, json: bool, quiet: bool) -> anyhow::Result<()>
         "registration: {} to {} target points, nominal RMSE {:.2} mm ({} iterations, start {} of {}); ensemble of {} ({} converged, {} wrong fits), error at tumor {:.2} mm RMS, R² on start offset {:.2}",
         r.metric, r.target_points, r.nominal_rmse_mm, r.nominal_iterations, r.best_start, r.starts_tried, r.members, r.members_converged, r.wrong_fits, r.error_rms_at_tumor_mm, r.r2_error_on_perturbation
     );
+    if let Some(c) = r.grid_calibration {
+        println!(
+            "grid calibration: {} exact members; exact minus grid at the tumor {:.3} mm RMS; spread {:.3} mm exact vs {:.3} mm raw grid; exact variance missed {:.1} %",
+            c.members,
+            c.rms_difference_mm,
+            c.exact_spread_mm,
+            c.grid_spread_mm,
+            100.0 * c.variance_missed_fraction
+        );
+    }
     if let Some(t) = r.true_error_at_tumor_mm {
         println!("ground truth: the nominal registration is off by {t:.2} mm at the tumor centre");
     }
@@ -519,7 +529,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 println!("  load + surface        {:8.2} s", r.load_and_surface_s);
                 println!("  nominal registration  {:8.2} s", r.nominal_registration_s);
                 println!("  ensemble              {:8.2} s  ({:.0} registrations/s, {:.1} ICP iterations each{})", r.ensemble_s, r.registrations_per_s, r.mean_icp_iterations,
-                    r.ensemble_grid_mm.map(|h| format!(", {h} mm distance grid")).unwrap_or_default());
+                    r.ensemble_grid_mm
+                        .map(|h| match r.grid_calibration_members {
+                            Some(m) => format!(", {h} mm distance grid calibrated by {m} exact"),
+                            None => format!(", raw {h} mm distance grid"),
+                        })
+                        .unwrap_or_default());
                 println!("  distance fields       {:8.2} s", r.distance_fields_s);
                 for m in &r.margins {
                     println!("  growth ({:<8})      {:8.2} s  ({} iterations, risk {:.4}, {:.2} cm³)", m.method, m.seconds, m.iterations, m.risk, m.margin_volume_cm3);

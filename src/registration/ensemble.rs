@@ -173,6 +173,78 @@ pub fn run<T: Target + ?Sized>(
     Ok(Ensemble { members: members? })
 }
 
+/// How a grid ensemble was calibrated against the exact search ([`calibrate`]), measured on
+/// the calibration members at one point (the tumor centre), with u = E·c − c.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct GridCalibration {
+    /// Members registered both ways; their exact results are kept as members.
+    pub members: usize,
+    /// RMS of the exact-minus-grid displacement |u_exact − u_grid| (mm).
+    pub rms_difference_mm: f64,
+    /// |mean of u_exact − u_grid|: the grid's bias (mm).
+    pub mean_difference_mm: f64,
+    /// RMS spread of u_exact about its mean (mm).
+    pub exact_spread_mm: f64,
+    /// RMS spread of u_grid about its mean (mm): the raw grid's, narrower.
+    pub grid_spread_mm: f64,
+    /// The part of the exact variance the calibration cannot carry over, 2 tr cov(u_grid,
+    /// u_exact − u_grid) / tr cov(u_exact): zero when the grid's error is independent of the
+    /// member, negative when the calibrated ensemble is wider than the exact one.
+    pub variance_missed_fraction: f64,
+}
+
+/// Calibrate a grid ensemble with the exact search (multi-fidelity Monte Carlo). `exact`
+/// holds the exact twins of the first members of `grid` (the same seeds: member k started
+/// from the same perturbation and noise, registered with the exact search), D_k =
+/// E_k^exact · (E_k^grid)⁻¹ their differences. The calibrated ensemble keeps the exact
+/// members, and gives every later grid member i one of those differences, D_k(i) · E_i^grid,
+/// k(i) drawn uniformly and reproducibly from `seed`. When the grid's error does not depend
+/// on the member (measured: [`GridCalibration::variance_missed_fraction`]), member i is then
+/// distributed exactly as an exact member: the grid's bias and its missing spread (the
+/// mesh's facets, which the trilinear field smooths) come back, and the risk it reports
+/// agrees with the exact ensemble's within Monte-Carlo error instead of 13–18 % below it.
+/// `at`: where the diagnostics are measured.
+pub fn calibrate(grid: &Ensemble, exact: &Ensemble, seed: u64, at: &Point3) -> (Ensemble, GridCalibration) {
+    let m = exact.len().min(grid.len());
+    if m == 0 {
+        let nan = f64::NAN;
+        let none = GridCalibration { members: 0, rms_difference_mm: nan, mean_difference_mm: nan, exact_spread_mm: nan, grid_spread_mm: nan, variance_missed_fraction: nan };
+        return (grid.clone(), none);
+    }
+    let diffs: Vec<Iso3> = (0..m).map(|k| exact.members[k].error * grid.members[k].error.inverse()).collect();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(mix_seed(seed, u64::MAX - 1));
+    let members = grid
+        .members
+        .iter()
+        .enumerate()
+        .map(|(i, g)| {
+            if i < m {
+                exact.members[i]
+            } else {
+                let k = rng.random_range(0..m);
+                Member { error: diffs[k] * g.error, ..*g }
+            }
+        })
+        .collect();
+    let u = |e: &Iso3| e * at - at;
+    let ue: Vec<Vector3> = exact.members[..m].iter().map(|x| u(&x.error)).collect();
+    let ug: Vec<Vector3> = grid.members[..m].iter().map(|x| u(&x.error)).collect();
+    let mean = |v: &[Vector3]| v.iter().fold(Vector3::zeros(), |a, x| a + x) / m as f64;
+    let (me, mg) = (mean(&ue), mean(&ug));
+    let spread = |v: &[Vector3], c: &Vector3| (v.iter().map(|x| (x - c).norm_squared()).sum::<f64>() / m as f64).sqrt();
+    let cross = ue.iter().zip(&ug).map(|(e, g)| (g - mg).dot(&((e - me) - (g - mg)))).sum::<f64>() / m as f64;
+    let exact_spread = spread(&ue, &me);
+    let calibration = GridCalibration {
+        members: m,
+        rms_difference_mm: (ue.iter().zip(&ug).map(|(e, g)| (e - g).norm_squared()).sum::<f64>() / m as f64).sqrt(),
+        mean_difference_mm: (me - mg).norm(),
+        exact_spread_mm: exact_spread,
+        grid_spread_mm: spread(&ug, &mg),
+        variance_missed_fraction: 2.0 * cross / exact_spread.powi(2),
+    };
+    (Ensemble { members }, calibration)
+}
+
 /// 3×4 affine `[R | t]` of a transform, row-major.
 pub fn affine12(t: &Iso3) -> [f64; 12] {
     let m = t.to_homogeneous();

@@ -278,6 +278,52 @@ mod tests {
         assert!(iterations.len() > 1, "members stopped at different iterations: {iterations:?}");
     }
 
+    /// The calibrated grid ensemble against its definition: the first m members are the
+    /// exact ensemble's, bit for bit; every other is its grid twin moved by one of the m
+    /// exact-minus-grid differences, drawn reproducibly and spread over the pool; the
+    /// diagnostics decompose the exact variance; m = 0 is the raw grid, m ≥ Nr the exact
+    /// ensemble.
+    #[test]
+    fn calibrated_grid_ensemble_is_the_exact_head_plus_grid_members_moved_by_exact_differences() {
+        let s = surface();
+        let img = swab_image(s);
+        let exact_target = MeshTarget::new(s).unwrap();
+        let grid_target = grid::GridTarget::around(s, &img, 25.0, 1.0, &exact_target).unwrap();
+        let (n, m, seed) = (120, 40, 17);
+        let opts = EnsembleOptions { n_registrations: n, ..Default::default() };
+        let icp_opts = IcpOptions::default();
+        let raw = ensemble::run(&img, &grid_target, &opts, &icp_opts, 1.0, seed, true, None).unwrap();
+        let head = ensemble::run(&img, &exact_target, &EnsembleOptions { n_registrations: m, ..opts.clone() }, &icp_opts, 1.0, seed, true, None).unwrap();
+        let c = centroid(&img);
+        let (cal, d) = ensemble::calibrate(&raw, &head, seed, &c);
+        assert_eq!(cal.len(), n);
+        assert_eq!(&cal.members[..m], &head.members[..], "the calibration members are the exact ones");
+        let diffs: Vec<Iso3> = (0..m).map(|k| head.members[k].error * raw.members[k].error.inverse()).collect();
+        let mut used = std::collections::BTreeSet::new();
+        for i in m..n {
+            let (x, g) = (&cal.members[i], &raw.members[i]);
+            let k = diffs.iter().position(|dk| *dk * g.error == x.error);
+            assert!(k.is_some(), "member {i} is not its grid twin moved by a calibration difference");
+            used.extend(k);
+            assert_eq!((x.rmse_mm, x.iterations, x.converged, x.perturbation), (g.rmse_mm, g.iterations, g.converged, g.perturbation));
+        }
+        assert!(used.len() >= m / 2, "80 draws from 40 differences used only {} of them", used.len());
+        // The grid does differ from the exact search, and the diagnostics decompose the exact
+        // variance: exact² = grid² + var(difference) + missed · exact².
+        assert!(d.members == m && d.rms_difference_mm > 1e-3, "{d:?}");
+        let var_d = d.rms_difference_mm.powi(2) - d.mean_difference_mm.powi(2);
+        let rebuilt = d.grid_spread_mm.powi(2) + var_d + d.variance_missed_fraction * d.exact_spread_mm.powi(2);
+        assert!((rebuilt - d.exact_spread_mm.powi(2)).abs() < 1e-12, "{rebuilt} vs {}", d.exact_spread_mm.powi(2));
+        // Reproducible; another seed draws other differences.
+        assert_eq!(ensemble::calibrate(&raw, &head, seed, &c).0, cal);
+        assert_ne!(ensemble::calibrate(&raw, &head, seed + 1, &c).0, cal);
+        // The two ends: no calibration members is the raw grid, all of them the exact ensemble.
+        let (none, d0) = ensemble::calibrate(&raw, &Ensemble::default(), seed, &c);
+        assert!(none == raw && d0.members == 0);
+        let all = ensemble::run(&img, &exact_target, &opts, &icp_opts, 1.0, seed, true, None).unwrap();
+        assert_eq!(ensemble::calibrate(&raw, &all, seed, &c).0, all);
+    }
+
     #[test]
     fn serial_and_parallel_ensembles_agree_bit_for_bit_and_csv_round_trips() {
         let s = surface();

@@ -83,6 +83,16 @@ pub fn write(path: &Path, p: &PageInputs) -> Result<(), OutputError> {
     for (k, v) in rows {
         h += &format!("<tr><td>{}</td><td>{}</td></tr>\n", escape(k), escape(&v));
     }
+    if let Some(c) = r.grid_calibration {
+        h += &format!(
+            "<tr><td>grid calibration: exact members, exact minus grid at the tumor centre (mm RMS), spread exact / raw grid (mm), exact variance missed</td><td>{}, {}, {} / {}, {} %</td></tr>\n",
+            c.members,
+            f(c.rms_difference_mm, 3),
+            f(c.exact_spread_mm, 3),
+            f(c.grid_spread_mm, 3),
+            f(100.0 * c.variance_missed_fraction, 1)
+        );
+    }
     if let Some(t) = r.true_error_at_tumor_mm {
         h += &format!("<tr><td>true error of the nominal registration at the tumor centre (mm, simulated truth)</td><td>{}</td></tr>\n", f(t, 3));
     }

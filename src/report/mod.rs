@@ -129,6 +129,11 @@ pub struct GridInfo {
     pub output_dims: [usize; 3],
 }
 
+/// The share of the exact ensemble's variance at the tumor that the grid calibration may
+/// miss before the report warns ([`crate::registration::ensemble::GridCalibration`]; the
+/// built-in phantom: −1.5 % at 250 calibration members, i.e. the calibrated ensemble wider).
+pub const MAX_VARIANCE_MISSED: f64 = 0.05;
+
 /// Notes a reader of the report must see.
 pub fn notes(reg: &RegistrationSummary, config: &Config) -> Vec<String> {
     let mut n = Vec::new();
@@ -147,10 +152,25 @@ pub fn notes(reg: &RegistrationSummary, config: &Config) -> Vec<String> {
             if reg.wrong_fits_excluded { "EXCLUDED from" } else { "kept in (conservative)" }
         ));
     }
-    if let (crate::registration::IcpMetric::PointToPlane, Some(h)) = (reg.metric, config.registration.ensemble_grid_mm) {
-        n.push(format!(
-            "the ensemble used the approximate {h} mm distance grid (registration.ensemble_grid_mm), which under-reports the positive-margin risk: on the built-in phantom a margin grown on it for α = 0.01 has a 1.2 % risk under the exact ensemble. Rerun without it (ensemble_grid_mm: null) for the margin you cut by."
-        ));
+    let h = config.registration.ensemble_grid_mm.unwrap_or(f64::NAN);
+    match reg.grid_calibration {
+        None => {}
+        Some(c) if c.members == 0 => n.push(format!(
+            "the ensemble used the raw {h} mm distance grid (registration.ensemble_grid_mm with ensemble_grid_calibration: 0), which under-reports the positive-margin risk: on the built-in phantom a margin grown on it for α = 0.01 has a 1.2 % risk under the exact ensemble. Calibrate it (ensemble_grid_calibration: 250) or rerun without it (ensemble_grid_mm: null) for the margin you cut by."
+        )),
+        Some(c) if c.members >= reg.members => {}
+        Some(c) => {
+            n.push(format!(
+                "the ensemble used the {h} mm distance grid, calibrated by {} exact registrations (exact minus grid at the tumor: {:.3} mm RMS; spread {:.3} mm exact vs {:.3} mm raw grid): its risk estimates the exact ensemble's within Monte-Carlo error but is not the same draw; for the exact ensemble bit for bit, set ensemble_grid_mm: null.",
+                c.members, c.rms_difference_mm, c.exact_spread_mm, c.grid_spread_mm
+            ));
+            if !(c.variance_missed_fraction <= MAX_VARIANCE_MISSED) {
+                n.push(format!(
+                    "the grid calibration misses {:.0} % of the exact ensemble's variance at the tumor (the grid's error depends on the member): the risk may be under-reported; rerun without the grid (ensemble_grid_mm: null), with a finer one, or with more calibration members.",
+                    100.0 * c.variance_missed_fraction
+                ));
+            }
+        }
     }
     if reg.members_converged < reg.members {
         n.push(format!("{} of {} members did not converge within {} ICP iterations.", reg.members - reg.members_converged, reg.members, config.registration.icp.max_iterations));

@@ -344,20 +344,22 @@ mod tests {
     use super::*;
 
     /// The service answer carries the planning report's notes: the exact ensemble's none,
-    /// the approximate grid's caveat.
+    /// the raw grid's caveat, the calibrated grid's calibration.
     #[test]
     fn the_service_message_carries_the_report_notes() {
         let case = Case::phantom(&TumorPlacement::default(), 1, Config::default().surface.smoothing_iterations).unwrap();
         let swab = simulate_swab(&case.surface, &SwabOptions::default(), 1).unwrap();
-        let caveat = "under-reports the positive-margin risk";
-        for grid in [None, Some(1.0)] {
+        let (raw, calibrated) = ("under-reports the positive-margin risk", "calibrated by 50 exact registrations");
+        for (grid, calibration) in [(None, 250), (Some(1.0), 0), (Some(1.0), 50)] {
             let mut config = Config::default();
             config.registration.ensemble_grid_mm = grid;
+            config.registration.ensemble_grid_calibration = calibration;
             let base = PlanBase { case: case.clone(), guess: swab.initial_guess, config };
             let out = compute(&base, swab.points_robot.clone(), 0.1, 200, Methods::Variable, 3, "psm1", "image", 1, Arc::new(AtomicU64::new(0))).unwrap();
             let m = &out.response.message;
             assert!(out.response.success && m.starts_with("variable margin: risk"), "{m}");
-            assert_eq!(m.contains(caveat), grid.is_some(), "{m}");
+            assert_eq!(m.contains(raw), grid.is_some() && calibration == 0, "{m}");
+            assert_eq!(m.contains(calibrated), grid.is_some() && calibration == 50, "{m}");
         }
     }
 }
