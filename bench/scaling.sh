@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Scaling tables (issue 4): end-to-end `safemargin bench` on the built-in phantom versus Nr
-# (0.4 mm grid) and versus grid spacing (Nr 25 000), with the opt-in 1 mm ensemble grid so
-# the ensemble does not dominate. Prints Markdown tables; JSON per run under target/scaling/.
+# (0.4 mm grid) and versus grid spacing (Nr 25 000), with the opt-in 1 mm ensemble grid
+# (calibrated by its default 250 exact registrations) so the ensemble does not dominate.
+# Prints Markdown tables; JSON per run under target/scaling/.
 #
 #   bench/scaling.sh            # Nr 1000 5000 25000 100000; spacing 0.8 0.6 0.4 0.3 0.2
 #   NRS="1000 5000" SPACINGS="0.8 0.4" bench/scaling.sh
@@ -23,7 +24,7 @@ print(f"| {sys.argv[2]} | {d['ensemble_s']:.2f} | {d['registrations_per_s']:.0f}
 PY
 }
 header="| ensemble s | reg/s | growth variable s | growth uniform s | end to end s | peak MiB | volume var / uni cm³ |"
-echo "Time vs Nr (0.4 mm grid, 1 mm ensemble grid):"
+echo "Time vs Nr (0.4 mm grid, 1 mm ensemble grid calibrated by 250 exact registrations):"
 echo "| Nr $header"
 echo "|---|---|---|---|---|---|---|---|"
 for nr in ${NRS:-1000 5000 25000 100000}; do
@@ -31,7 +32,7 @@ for nr in ${NRS:-1000 5000 25000 100000}; do
   row "$out/nr_$nr.json" "$nr"
 done
 echo
-echo "Time vs grid spacing (Nr 25000, 1 mm ensemble grid):"
+echo "Time vs grid spacing (Nr 25000, 1 mm ensemble grid calibrated by 250 exact registrations):"
 echo "| spacing mm $header"
 echo "|---|---|---|---|---|---|---|---|"
 for s in ${SPACINGS:-0.8 0.6 0.4 0.3 0.2}; do

@@ -164,6 +164,8 @@ pub fn notes(reg: &RegistrationSummary, config: &Config) -> Vec<String> {
                 "the ensemble used the {h} mm distance grid, calibrated by {} exact registrations (exact minus grid at the tumor: {:.3} mm RMS; spread {:.3} mm exact vs {:.3} mm raw grid): its risk estimates the exact ensemble's within Monte-Carlo error but is not the same draw; for the exact ensemble bit for bit, set ensemble_grid_mm: null.",
                 c.members, c.rms_difference_mm, c.exact_spread_mm, c.grid_spread_mm
             ));
+            // NaN (no spread to compare) warns too.
+            #[allow(clippy::neg_cmp_op_on_partial_ord)]
             if !(c.variance_missed_fraction <= MAX_VARIANCE_MISSED) {
                 n.push(format!(
                     "the grid calibration misses {:.0} % of the exact ensemble's variance at the tumor (the grid's error depends on the member): the risk may be under-reported; rerun without the grid (ensemble_grid_mm: null), with a finer one, or with more calibration members.",
