@@ -69,6 +69,24 @@ fn bag_replay_compute_and_late_console() {
     assert!((500..=553).contains(&n), "accepted {n} of 553 swab samples");
     assert_eq!(st["state"], "done");
     assert_eq!(l["swab_points"].as_u64(), Some(n), "~/swab carries the accumulated points");
+    assert_eq!(r["node_errors"], 0, "the node logged errors (printed above)");
+}
+
+/// Without pedal gating the swab includes the tool's approach: the registration refuses it
+/// with its RMSE, and nothing is published.
+#[test]
+fn an_ungated_swab_with_the_approach_motion_is_refused_clearly() {
+    let r = scenario("ungated");
+    assert_eq!(r["start"]["success"], true, "{}", r["start"]);
+    let c = &r["compute"];
+    let msg = c["message"].as_str().unwrap_or_default();
+    assert_eq!(c["success"], false, "{c}");
+    assert!(msg.contains("does not fit the kidney surface") && msg.contains("RMSE"), "{msg}");
+    // More points than the 553 on the surface: the approach samples were recorded.
+    let points = r["status"]["points"].as_u64().unwrap();
+    assert!(points > 553, "{}", r["status"]);
+    assert!(r["status"]["message"].as_str().unwrap_or_default().contains("does not fit"), "{}", r["status"]);
+    assert!(r["latched"].is_null() || r["latched"]["margin_mesh_points"].as_u64().unwrap_or(0) == 0, "published after a refusal: {}", r["latched"]);
 }
 
 #[test]

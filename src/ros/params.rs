@@ -161,6 +161,16 @@ fn set_dotted(root: &mut serde_yaml_ng::Value, key: &str, value: serde_yaml_ng::
     }
 }
 
+/// The merged parameters as [`NodeParams`], or serde's error. `from_value`'s error loses the
+/// key's path; the same document parsed from text names it, so its message is preferred when
+/// that parse fails too (it may not: from text, `null` would be read as the string "null").
+fn typed(merged: &serde_yaml_ng::Value) -> Result<NodeParams, String> {
+    serde_yaml_ng::from_value(merged.clone()).map_err(|e| {
+        let with_path = serde_yaml_ng::to_string(merged).ok().and_then(|text| serde_yaml_ng::from_str::<NodeParams>(&text).err());
+        with_path.map_or_else(|| e.to_string(), |p| p.to_string())
+    })
+}
+
 /// Parameters: defaults ← params files (section of `node_name` or `/**`) ← `-p` overrides.
 pub fn load_params(files: &[PathBuf], overrides: &[(String, String)], node_name: &str) -> Result<NodeParams, ConfigError> {
     let mut merged = serde_yaml_ng::to_value(NodeParams::default()).map_err(|e| ConfigError::field("params", "", e.to_string()))?;
@@ -177,12 +187,19 @@ pub fn load_params(files: &[PathBuf], overrides: &[(String, String)], node_name:
         if !found {
             return Err(ConfigError::File { path: f.clone(), msg: format!("no '{node_name}: ros__parameters:' (or '/**:') section") });
         }
+        // Name the file that breaks the parameters, not just "parameters".
+        typed(&merged).map_err(|msg| ConfigError::File { path: f.clone(), msg })?;
     }
     for (k, v) in overrides {
         let val: serde_yaml_ng::Value = serde_yaml_ng::from_str(v).unwrap_or(serde_yaml_ng::Value::String(v.clone()));
         set_dotted(&mut merged, k, val);
+        // Name the override that breaks them (an empty value is YAML null, not "").
+        typed(&merged).map_err(|e| {
+            let hint = if v.trim().is_empty() { format!(" (an empty value is null; for an empty string write -p {k}:=\"''\")") } else { String::new() };
+            ConfigError::field(&format!("-p {k}"), v, format!("{e}{hint}"))
+        })?;
     }
-    let p: NodeParams = serde_yaml_ng::from_value(merged).map_err(|e| ConfigError::field("parameters", "", e.to_string()))?;
+    let p = typed(&merged).map_err(|e| ConfigError::field("parameters", "", e))?;
     p.validate()?;
     Ok(p)
 }
@@ -251,7 +268,16 @@ mod tests {
         assert_eq!(p.swab.min_spacing_mm, 1.5);
         assert_eq!(p.n_registrations, 500);
         assert!(load_params(&[f.clone()], &[("risk_tolerance".into(), "2".into())], "safemargin").unwrap_err().to_string().contains("risk_tolerance"));
-        assert!(load_params(&[f], &[("nonsense".into(), "1".into())], "safemargin").is_err());
+        assert!(load_params(&[f.clone()], &[("nonsense".into(), "1".into())], "safemargin").unwrap_err().to_string().contains("-p nonsense"));
+        // `-p gate_topic:=` (the shell ate the quotes): the error names the key and the fix;
+        // `-p gate_topic:="''"` is the empty string.
+        let e = load_params(&[f.clone()], &[("gate_topic".into(), "".into())], "safemargin").unwrap_err().to_string();
+        assert!(e.contains("-p gate_topic") && e.contains("-p gate_topic:=\"''\""), "{e}");
+        assert_eq!(load_params(&[f.clone()], &[("gate_topic".into(), "''".into())], "safemargin").unwrap().gate_topic, "");
+        let bad = d.path().join("bad.yaml");
+        std::fs::write(&bad, "safemargin:\n  ros__parameters:\n    n_registrations: many\n").unwrap();
+        let e = load_params(&[f, bad.clone()], &[], "safemargin").unwrap_err().to_string();
+        assert!(e.contains(&bad.display().to_string()) && e.contains("n_registrations"), "{e}");
         let g = d.path().join("q.yaml");
         std::fs::write(&g, "other:\n  ros__parameters: {}\n").unwrap();
         assert!(load_params(&[g], &[], "safemargin").is_err());

@@ -4,3 +4,7 @@ node n -p gate_topic:=/console/coag >/dev/null
 result compute "$("$bin/safemargin_node" call compute_margin --alpha 0.05 --nr 300 --method variable --timeout 300)"
 result latched "$("$bin/safemargin_node" latched --timeout 30)"
 result status "$("$bin/safemargin_node" status --timeout 10)"
+# The node's own log: no ERROR (ros2-client logs one per silent latched topic and poll if
+# the node asks a writer that never matched a reader for its count).
+grep ERROR "$work/n.log" >&2 || true
+result node_errors "$(grep -c ERROR "$work/n.log" || true)"

@@ -115,6 +115,7 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
     // new reader matches: latched for late joiners, with a history of one.
     let mut held: Option<crate::ros::node::ComputeOutputs> = None;
     let mut matched = [0usize; 6]; // margin, tumor, overlay, risk, registration, swab
+    let latched_topics = ["~/margin_mesh", "~/tumor_mesh", "~/overlay", "~/margin_risk", "~/registration", "~/swab"].map(r);
     let mut last_match_check = Instant::now();
     let pub_swab = latched!(PointCloud2, "~/swab", "sensor_msgs", "PointCloud2");
     let pub_status = latched!(Status, "~/status", "safemargin", "Status");
@@ -283,13 +284,17 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
         // Latched results and swab cloud: at ≤ 2 Hz, look for newly matched readers.
         if last_match_check.elapsed() > Duration::from_millis(500) {
             last_match_check = Instant::now();
+            // A writer's matched readers, asked only once discovery has seen a reader on its
+            // topic: ros2-client logs an ERROR ("Publisher … not known to node") for a
+            // writer that has never matched one, twice a second per silent topic.
+            let count = |k: usize, matched: &dyn Fn() -> usize| if node.subscription_count(&latched_topics[k]) == 0 { 0 } else { matched() };
             let now: [usize; 6] = [
-                pub_margin.get_subscription_count(&node),
-                pub_tumor.get_subscription_count(&node),
-                pub_overlay.get_subscription_count(&node),
-                pub_risk.get_subscription_count(&node),
-                pub_reg.get_subscription_count(&node),
-                pub_swab.get_subscription_count(&node),
+                count(0, &|| pub_margin.get_subscription_count(&node)),
+                count(1, &|| pub_tumor.get_subscription_count(&node)),
+                count(2, &|| pub_overlay.get_subscription_count(&node)),
+                count(3, &|| pub_risk.get_subscription_count(&node)),
+                count(4, &|| pub_reg.get_subscription_count(&node)),
+                count(5, &|| pub_swab.get_subscription_count(&node)),
             ];
             let fresh = |k: usize| now[k] > 0 && (matched[k] == usize::MAX || now[k] > matched[k]);
             if let Some(out) = &held {

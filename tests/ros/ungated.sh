@@ -1,0 +1,11 @@
+source "$(dirname "$0")/lib.sh"
+# No pedal gating: recording from ~/start_swab takes every pose of the bag, the approach
+# motion before the pedal too. The registration must refuse that swab, not fit it.
+node n >/dev/null
+sleep 2
+result start "$("$bin/safemargin_node" call start_swab --timeout 20)"
+"$bin/safemargin" bag play "$root/bags/phantom_swab" --rate 4 >&2
+# A refused computation exits non-zero; its answer is the result.
+result compute "$("$bin/safemargin_node" call compute_margin --alpha 0.05 --nr 200 --method variable --timeout 120 || true)"
+result status "$("$bin/safemargin_node" status --timeout 10)"
+result latched "$("$bin/safemargin_node" latched --timeout 5 || echo null)"
