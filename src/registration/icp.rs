@@ -58,10 +58,10 @@ impl Default for IcpOptions {
 
 impl IcpOptions {
     /// The relative RMSE change that stops ICP: as set, or 1e-4 for point-to-plane (it
-    /// converges in a few Gauss–Newton steps; 1e-5 only adds tangential sliding: 7.4 instead
-    /// of 4.6 iterations, 1.8 % of members running to the iteration cap, the same spread to
-    /// 0.1 %, members 0.03 mm apart, see README) and 1e-5 for point-to-point (it crawls:
-    /// at 1e-4 it stops early, 5 % wider).
+    /// converges in a few Gauss–Newton steps; 1e-5 only adds iterations: 5.4 instead of 4.6,
+    /// the same spread to 0.2 %, members 0.02 mm apart, see README; with face normals
+    /// instead of the distance gradient it slid on, 1.8 % of members to the iteration cap)
+    /// and 1e-5 for point-to-point (it crawls: at 1e-4 it stops early, 5 % wider).
     pub fn rmse_tolerance(&self) -> f64 {
         self.tol_rmse_relative.unwrap_or(match self.metric {
             IcpMetric::PointToPlane => 1e-4,
