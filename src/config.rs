@@ -72,7 +72,8 @@ pub struct RegistrationConfig {
     /// Point-to-plane ensemble: cell size (mm) of the O(1) signed-distance grid around the
     /// swab (≈ 40× faster ICP). `null` (default) uses the exact closest point on the mesh.
     /// The raw grid's members differ by ~0.07 mm RMS at the tumor and its spread is ~2 %
-    /// smaller, which under-reports the risk by 13–18 %; see `ensemble_grid_calibration`.
+    /// smaller, which under-reports the risk (6–31 % in our measurements); see
+    /// `ensemble_grid_calibration`.
     pub ensemble_grid_mm: Option<f64>,
     /// With `ensemble_grid_mm`: this many members are also registered with the exact search
     /// and kept, and every other member carries one of their exact-minus-grid differences

@@ -202,7 +202,8 @@ pub struct GridCalibration {
 /// on the member (measured: [`GridCalibration::variance_missed_fraction`]), member i is then
 /// distributed exactly as an exact member: the grid's bias and its missing spread (the
 /// mesh's facets, which the trilinear field smooths) come back, and the risk it reports
-/// agrees with the exact ensemble's within Monte-Carlo error instead of 13–18 % below it.
+/// agrees with the exact ensemble's within Monte-Carlo error instead of 6–31 % below it
+/// (README, Targets).
 /// `at`: where the diagnostics are measured.
 pub fn calibrate(grid: &Ensemble, exact: &Ensemble, seed: u64, at: &Point3) -> (Ensemble, GridCalibration) {
     let m = exact.len().min(grid.len());

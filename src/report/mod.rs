@@ -419,3 +419,50 @@ pub fn write_run(dir: &OutputDir, case: &Case, plan: &PlanResult, config: &Confi
     )?;
     Ok((all_metrics, files))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::registration::ensemble::GridCalibration;
+
+    fn summary(grid_calibration: Option<GridCalibration>) -> RegistrationSummary {
+        RegistrationSummary {
+            metric: crate::registration::IcpMetric::PointToPlane,
+            target_points: 1000,
+            swab_points: 553,
+            nominal_rmse_mm: 1.0,
+            nominal_iterations: 5,
+            nominal_converged: true,
+            starts_tried: 13,
+            best_start: 0,
+            members: 2000,
+            members_converged: 2000,
+            wrong_fits: 0,
+            wrong_fits_excluded: false,
+            member_rmse_median_mm: 1.4,
+            r2_error_on_perturbation: 0.0,
+            error_rms_at_tumor_mm: 0.3,
+            true_error_at_tumor_mm: None,
+            grid_calibration,
+        }
+    }
+
+    /// The notes tell the exact ensemble, the raw grid, the calibrated grid (and warn when
+    /// its calibration misses more than MAX_VARIANCE_MISSED of the exact variance, or cannot
+    /// tell), and a calibration that covered every member apart.
+    #[test]
+    fn notes_tell_raw_from_calibrated_grid_and_warn_on_a_dependent_grid_error() {
+        let mut config = Config::default();
+        assert!(notes(&summary(None), &config).is_empty());
+        config.registration.ensemble_grid_mm = Some(1.0);
+        let cal = |members: usize, missed: f64| GridCalibration { members, rms_difference_mm: 0.07, mean_difference_mm: 0.02, exact_spread_mm: 0.29, grid_spread_mm: 0.285, variance_missed_fraction: missed };
+        let raw = notes(&summary(Some(cal(0, f64::NAN))), &config).join("\n");
+        assert!(raw.contains("raw 1 mm distance grid") && raw.contains("under-reports"), "{raw}");
+        for (missed, warns) in [(-0.02, false), (0.049, false), (0.051, true), (f64::NAN, true)] {
+            let n = notes(&summary(Some(cal(250, missed))), &config);
+            assert!(n[0].contains("calibrated by 250 exact registrations") && !n[0].contains("under-reports"), "{n:?}");
+            assert_eq!(n.iter().any(|x| x.contains("misses")), warns, "missed {missed}: {n:?}");
+        }
+        assert!(notes(&summary(Some(cal(2000, -0.01))), &config).is_empty(), "every member exact: nothing to note");
+    }
+}
