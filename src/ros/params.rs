@@ -262,18 +262,18 @@ mod tests {
         let d = tempfile::tempdir().unwrap();
         let f = d.path().join("p.yaml");
         std::fs::write(&f, "safemargin:\n  ros__parameters:\n    risk_tolerance: 0.05\n    plan:\n      phantom_seed: 3\n").unwrap();
-        let p = load_params(&[f.clone()], &[("swab.min_spacing_mm".into(), "1.5".into()), ("n_registrations".into(), "500".into())], "safemargin").unwrap();
+        let p = load_params(std::slice::from_ref(&f), &[("swab.min_spacing_mm".into(), "1.5".into()), ("n_registrations".into(), "500".into())], "safemargin").unwrap();
         assert_eq!(p.risk_tolerance, 0.05);
         assert_eq!(p.plan.phantom_seed, 3);
         assert_eq!(p.swab.min_spacing_mm, 1.5);
         assert_eq!(p.n_registrations, 500);
-        assert!(load_params(&[f.clone()], &[("risk_tolerance".into(), "2".into())], "safemargin").unwrap_err().to_string().contains("risk_tolerance"));
-        assert!(load_params(&[f.clone()], &[("nonsense".into(), "1".into())], "safemargin").unwrap_err().to_string().contains("-p nonsense"));
+        assert!(load_params(std::slice::from_ref(&f), &[("risk_tolerance".into(), "2".into())], "safemargin").unwrap_err().to_string().contains("risk_tolerance"));
+        assert!(load_params(std::slice::from_ref(&f), &[("nonsense".into(), "1".into())], "safemargin").unwrap_err().to_string().contains("-p nonsense"));
         // `-p gate_topic:=` (the shell ate the quotes): the error names the key and the fix;
         // `-p gate_topic:="''"` is the empty string.
-        let e = load_params(&[f.clone()], &[("gate_topic".into(), "".into())], "safemargin").unwrap_err().to_string();
+        let e = load_params(std::slice::from_ref(&f), &[("gate_topic".into(), "".into())], "safemargin").unwrap_err().to_string();
         assert!(e.contains("-p gate_topic") && e.contains("-p gate_topic:=\"''\""), "{e}");
-        assert_eq!(load_params(&[f.clone()], &[("gate_topic".into(), "''".into())], "safemargin").unwrap().gate_topic, "");
+        assert_eq!(load_params(std::slice::from_ref(&f), &[("gate_topic".into(), "''".into())], "safemargin").unwrap().gate_topic, "");
         let bad = d.path().join("bad.yaml");
         std::fs::write(&bad, "safemargin:\n  ros__parameters:\n    n_registrations: many\n").unwrap();
         let e = load_params(&[f, bad.clone()], &[], "safemargin").unwrap_err().to_string();
