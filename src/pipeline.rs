@@ -169,6 +169,27 @@ impl Case {
     pub fn tumor_centre(&self) -> Point3 {
         self.tumor.centroid().unwrap_or_else(Point3::origin)
     }
+
+    /// The tumor centre, then the tumor voxels farthest along −x, +x, −y, +y, −z and +z
+    /// (where a registration's rotation moves the tumor most); just the centre for an empty
+    /// tumor.
+    pub fn tumor_probe_points(&self) -> Vec<Point3> {
+        let mut out = vec![self.tumor_centre()];
+        let mut ext: [Option<Point3>; 6] = [None; 6];
+        for (idx, _) in self.tumor.data.iter().enumerate().filter(|(_, &v)| v != 0) {
+            let p = self.tumor.geometry.world_of(idx);
+            for a in 0..3 {
+                if ext[2 * a].is_none_or(|q| p[a] < q[a]) {
+                    ext[2 * a] = Some(p);
+                }
+                if ext[2 * a + 1].is_none_or(|q| p[a] > q[a]) {
+                    ext[2 * a + 1] = Some(p);
+                }
+            }
+        }
+        out.extend(ext.into_iter().flatten());
+        out
+    }
 }
 
 /// Wall time per phase (s).
@@ -295,7 +316,7 @@ impl Plan {
                     0 => Ensemble::default(),
                     m => ensemble::run(&swab_image, target, &EnsembleOptions { n_registrations: m, ..opts.clone() }, icp, nominal.fit.rmse_mm, seed, true, Some(&tick))?,
                 };
-                let (e, c) = ensemble::calibrate(&raw, &exact, seed, &self.case.tumor_centre());
+                let (e, c) = ensemble::calibrate(&raw, &exact, seed, &self.case.tumor_probe_points());
                 progress.done();
                 return Ok((e, Some(c)));
             }

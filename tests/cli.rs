@@ -119,7 +119,10 @@ fn demo_prints_the_comparison_and_keeps_the_tolerance() {
         let rep = report(&out3);
         let notes = rep["notes"].to_string();
         assert!(notes.contains(note), "{notes}");
-        assert_eq!(rep["registration"]["grid_calibration"]["members"].as_u64(), Some(calibration as u64), "{}", rep["registration"]);
+        let cal = &rep["registration"]["grid_calibration"];
+        assert_eq!(cal["members"].as_u64(), Some(calibration as u64), "{}", rep["registration"]);
+        // Measured when calibrated (over the tumor's probe points), null (NaN) for the raw grid.
+        assert_eq!(cal["variance_missed_fraction"].as_f64().is_some_and(f64::is_finite), calibration > 0, "{cal}");
         assert!(std::fs::read_to_string(out3.join("report.html")).unwrap().contains(note));
     }
 }

@@ -411,7 +411,7 @@ fn print_run(s: &app::RunSummary, json: bool, quiet: bool) -> anyhow::Result<()>
     );
     if let Some(c) = r.grid_calibration {
         println!(
-            "grid calibration: {} exact members; exact minus grid at the tumor {:.3} mm RMS; spread {:.3} mm exact vs {:.3} mm raw grid; exact variance not carried over {:.1} % (warns above 5 %)",
+            "grid calibration: {} exact members; exact minus grid at the tumor {:.3} mm RMS; spread {:.3} mm exact vs {:.3} mm raw grid; exact variance not carried over {:.1} % over the tumor (warns above 5 %)",
             c.members,
             c.rms_difference_mm,
             c.exact_spread_mm,

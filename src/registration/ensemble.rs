@@ -174,7 +174,9 @@ pub fn run<T: Target + ?Sized>(
 }
 
 /// How a grid ensemble was calibrated against the exact search ([`calibrate`]), measured on
-/// the calibration members at one point (the tumor centre), with u = E·c − c.
+/// the calibration members with u = E·c − c at the first probe point c (the tumor centre);
+/// the variance not carried over is the largest over every probe point (the centre and the
+/// tumor's extremes, where the rotation part of the error shows).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct GridCalibration {
     /// Members registered both ways; their exact results are kept as members.
@@ -188,8 +190,9 @@ pub struct GridCalibration {
     /// RMS spread of u_grid about its mean (mm): the raw grid's, narrower.
     pub grid_spread_mm: f64,
     /// The part of the exact variance the calibration cannot carry over, 2 tr cov(u_grid,
-    /// u_exact − u_grid) / tr cov(u_exact): zero when the grid's error is independent of the
-    /// member, negative when the calibrated ensemble is wider than the exact one.
+    /// u_exact − u_grid) / tr cov(u_exact), the largest over the probe points: zero when the
+    /// grid's error is independent of the member, negative when the calibrated ensemble is
+    /// wider than the exact one.
     pub variance_missed_fraction: f64,
 }
 
@@ -204,13 +207,13 @@ pub struct GridCalibration {
 /// mesh's facets, which the trilinear field smooths) come back, and the risk it reports
 /// agrees with the exact ensemble's within Monte-Carlo error instead of 6–31 % below it
 /// (README, Targets).
-/// `at`: where the diagnostics are measured.
-pub fn calibrate(grid: &Ensemble, exact: &Ensemble, seed: u64, at: &Point3) -> (Ensemble, GridCalibration) {
+/// `at`: the probe points of the diagnostics (the first one for the spreads).
+pub fn calibrate(grid: &Ensemble, exact: &Ensemble, seed: u64, at: &[Point3]) -> (Ensemble, GridCalibration) {
     let m = exact.len().min(grid.len());
+    let nan = f64::NAN;
+    let unmeasured = |members| GridCalibration { members, rms_difference_mm: nan, mean_difference_mm: nan, exact_spread_mm: nan, grid_spread_mm: nan, variance_missed_fraction: nan };
     if m == 0 {
-        let nan = f64::NAN;
-        let none = GridCalibration { members: 0, rms_difference_mm: nan, mean_difference_mm: nan, exact_spread_mm: nan, grid_spread_mm: nan, variance_missed_fraction: nan };
-        return (grid.clone(), none);
+        return (grid.clone(), unmeasured(0));
     }
     let diffs: Vec<Iso3> = (0..m).map(|k| exact.members[k].error * grid.members[k].error.inverse()).collect();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(mix_seed(seed, u64::MAX - 1));
@@ -227,21 +230,27 @@ pub fn calibrate(grid: &Ensemble, exact: &Ensemble, seed: u64, at: &Point3) -> (
             }
         })
         .collect();
-    let u = |e: &Iso3| e * at - at;
-    let ue: Vec<Vector3> = exact.members[..m].iter().map(|x| u(&x.error)).collect();
-    let ug: Vec<Vector3> = grid.members[..m].iter().map(|x| u(&x.error)).collect();
     let mean = |v: &[Vector3]| v.iter().fold(Vector3::zeros(), |a, x| a + x) / m as f64;
-    let (me, mg) = (mean(&ue), mean(&ug));
     let spread = |v: &[Vector3], c: &Vector3| (v.iter().map(|x| (x - c).norm_squared()).sum::<f64>() / m as f64).sqrt();
-    let cross = ue.iter().zip(&ug).map(|(e, g)| (g - mg).dot(&((e - me) - (g - mg)))).sum::<f64>() / m as f64;
-    let exact_spread = spread(&ue, &me);
+    // Displacements at p: exact, grid; their means; the exact variance not carried over.
+    let at_point = |p: &Point3| {
+        let ue: Vec<Vector3> = exact.members[..m].iter().map(|x| x.error * p - p).collect();
+        let ug: Vec<Vector3> = grid.members[..m].iter().map(|x| x.error * p - p).collect();
+        let (me, mg) = (mean(&ue), mean(&ug));
+        let cross = ue.iter().zip(&ug).map(|(e, g)| (g - mg).dot(&((e - me) - (g - mg)))).sum::<f64>() / m as f64;
+        let missed = 2.0 * cross / spread(&ue, &me).powi(2);
+        (ue, ug, me, mg, missed)
+    };
+    let Some(first) = at.first() else { return (Ensemble { members }, unmeasured(m)) };
+    let (ue, ug, me, mg, missed_centre) = at_point(first);
     let calibration = GridCalibration {
         members: m,
         rms_difference_mm: (ue.iter().zip(&ug).map(|(e, g)| (e - g).norm_squared()).sum::<f64>() / m as f64).sqrt(),
         mean_difference_mm: (me - mg).norm(),
-        exact_spread_mm: exact_spread,
+        exact_spread_mm: spread(&ue, &me),
         grid_spread_mm: spread(&ug, &mg),
-        variance_missed_fraction: 2.0 * cross / exact_spread.powi(2),
+        // NaN anywhere stays NaN (and warns).
+        variance_missed_fraction: at[1..].iter().map(|p| at_point(p).4).fold(missed_centre, |a, b| if a.is_nan() || b.is_nan() { f64::NAN } else { a.max(b) }),
     };
     (Ensemble { members }, calibration)
 }

@@ -295,7 +295,8 @@ mod tests {
         let raw = ensemble::run(&img, &grid_target, &opts, &icp_opts, 1.0, seed, true, None).unwrap();
         let head = ensemble::run(&img, &exact_target, &EnsembleOptions { n_registrations: m, ..opts.clone() }, &icp_opts, 1.0, seed, true, None).unwrap();
         let c = centroid(&img);
-        let (cal, d) = ensemble::calibrate(&raw, &head, seed, &c);
+        let probes = [c, c + crate::math::Vector3::new(15.0, 0.0, 0.0), c - crate::math::Vector3::new(0.0, 0.0, 15.0)];
+        let (cal, d) = ensemble::calibrate(&raw, &head, seed, &probes[..1]);
         assert_eq!(cal.len(), n);
         assert_eq!(&cal.members[..m], &head.members[..], "the calibration members are the exact ones");
         let diffs: Vec<Iso3> = (0..m).map(|k| head.members[k].error * raw.members[k].error.inverse()).collect();
@@ -315,13 +316,21 @@ mod tests {
         let rebuilt = d.grid_spread_mm.powi(2) + var_d + d.variance_missed_fraction * d.exact_spread_mm.powi(2);
         assert!((rebuilt - d.exact_spread_mm.powi(2)).abs() < 1e-12, "{rebuilt} vs {}", d.exact_spread_mm.powi(2));
         // Reproducible; another seed draws other differences.
-        assert_eq!(ensemble::calibrate(&raw, &head, seed, &c).0, cal);
-        assert_ne!(ensemble::calibrate(&raw, &head, seed + 1, &c).0, cal);
+        assert_eq!(ensemble::calibrate(&raw, &head, seed, &probes[..1]).0, cal);
+        assert_ne!(ensemble::calibrate(&raw, &head, seed + 1, &probes[..1]).0, cal);
+        // More probe points: the same members and spreads, the variance not carried over the
+        // largest of each point's own.
+        let (cal3, d3) = ensemble::calibrate(&raw, &head, seed, &probes);
+        assert_eq!(cal3, cal);
+        assert_eq!((d3.rms_difference_mm, d3.exact_spread_mm, d3.grid_spread_mm), (d.rms_difference_mm, d.exact_spread_mm, d.grid_spread_mm));
+        let each: Vec<f64> = probes.iter().map(|p| ensemble::calibrate(&raw, &head, seed, std::slice::from_ref(p)).1.variance_missed_fraction).collect();
+        assert_eq!(d3.variance_missed_fraction, each.iter().copied().fold(f64::MIN, f64::max), "{each:?}");
+        assert!(each.windows(2).any(|w| w[0] != w[1]), "the probe points see different errors: {each:?}");
         // The two ends: no calibration members is the raw grid, all of them the exact ensemble.
-        let (none, d0) = ensemble::calibrate(&raw, &Ensemble::default(), seed, &c);
+        let (none, d0) = ensemble::calibrate(&raw, &Ensemble::default(), seed, &probes);
         assert!(none == raw && d0.members == 0);
         let all = ensemble::run(&img, &exact_target, &opts, &icp_opts, 1.0, seed, true, None).unwrap();
-        assert_eq!(ensemble::calibrate(&raw, &all, seed, &c).0, all);
+        assert_eq!(ensemble::calibrate(&raw, &all, seed, &probes).0, all);
     }
 
     #[test]

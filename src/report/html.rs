@@ -85,7 +85,7 @@ pub fn write(path: &Path, p: &PageInputs) -> Result<(), OutputError> {
     }
     if let Some(c) = r.grid_calibration {
         h += &format!(
-            "<tr><td>grid calibration: exact members, exact minus grid at the tumor centre (mm RMS), spread exact / raw grid (mm), share of the exact variance not carried over (warns above 5 %)</td><td>{}, {}, {} / {}, {} %</td></tr>\n",
+            "<tr><td>grid calibration: exact members, exact minus grid at the tumor centre (mm RMS), spread exact / raw grid (mm), share of the exact variance not carried over, largest over the tumor centre and extremes (warns above 5 %)</td><td>{}, {}, {} / {}, {} %</td></tr>\n",
             c.members,
             f(c.rms_difference_mm, 3),
             f(c.exact_spread_mm, 3),

@@ -129,9 +129,10 @@ pub struct GridInfo {
     pub output_dims: [usize; 3],
 }
 
-/// The share of the exact ensemble's variance at the tumor that the grid calibration may
-/// miss before the report warns ([`crate::registration::ensemble::GridCalibration`]; the
-/// built-in phantom: −1.5 % at 250 calibration members, i.e. the calibrated ensemble wider).
+/// The share of the exact ensemble's variance over the tumor that the grid calibration may
+/// miss before the report warns ([`crate::registration::ensemble::GridCalibration`]; six
+/// cases at 250 calibration members: −3.0 % to +0.6 %, negative: the calibrated ensemble
+/// wider).
 pub const MAX_VARIANCE_MISSED: f64 = 0.05;
 
 /// Notes a reader of the report must see.
@@ -168,7 +169,7 @@ pub fn notes(reg: &RegistrationSummary, config: &Config) -> Vec<String> {
             #[allow(clippy::neg_cmp_op_on_partial_ord)]
             if !(c.variance_missed_fraction <= MAX_VARIANCE_MISSED) {
                 n.push(format!(
-                    "the grid calibration misses {:.0} % of the exact ensemble's variance at the tumor (the grid's error depends on the member): the risk may be under-reported; rerun without the grid (ensemble_grid_mm: null), with a finer one, or with more calibration members.",
+                    "the grid calibration misses {:.0} % of the exact ensemble's variance over the tumor (the grid's error depends on the member): the risk may be under-reported; rerun without the grid (ensemble_grid_mm: null), with a finer one, or with more calibration members.",
                     100.0 * c.variance_missed_fraction
                 ));
             }
