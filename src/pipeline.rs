@@ -309,7 +309,7 @@ impl Plan {
         let calibration = grid.as_ref().map_or(0, |_| reg.ensemble_grid_calibration.min(opts.n_registrations));
         progress.phase("ensemble", (opts.n_registrations + calibration) as u64);
         let tick = || progress.tick();
-        let e = match &grid {
+        let out = match &grid {
             Some(g) => {
                 let raw = ensemble::run(&swab_image, g, opts, icp, nominal.fit.rmse_mm, seed, true, Some(&tick))?;
                 let exact = match calibration {
@@ -317,13 +317,12 @@ impl Plan {
                     m => ensemble::run(&swab_image, target, &EnsembleOptions { n_registrations: m, ..opts.clone() }, icp, nominal.fit.rmse_mm, seed, true, Some(&tick))?,
                 };
                 let (e, c) = ensemble::calibrate(&raw, &exact, seed, &self.case.tumor_probe_points());
-                progress.done();
-                return Ok((e, Some(c)));
+                (e, Some(c))
             }
-            None => ensemble::run(&swab_image, target, opts, icp, nominal.fit.rmse_mm, seed, true, Some(&tick))?,
+            None => (ensemble::run(&swab_image, target, opts, icp, nominal.fit.rmse_mm, seed, true, Some(&tick))?, None),
         };
         progress.done();
-        Ok((e, None))
+        Ok(out)
     }
 
     /// The whole pipeline.

@@ -37,8 +37,8 @@ Parameters, topics and services: see the README's \"ROS 2 node\" section.
 DDS discovery uses multicast: run it where that is allowed (launch_scripts/netns.sh gives a
 private loopback-only namespace).";
 
-/// The node's own options (everything else must come after `--ros-args`): flags that take a
-/// value, and the value-less ones.
+/// The node's own options, each taking a value (everything else must come after
+/// `--ros-args`).
 const NODE_FLAGS: [&str; 2] = ["--replay", "--rate"];
 
 /// Refuse anything in `rest` the node does not know, before any DDS traffic.

@@ -91,9 +91,9 @@ impl Progress for Counter {
     }
 }
 
-/// Run one computation (on a worker thread).
 /// The service's success message: the summary, then every note the planning report would
-/// carry (an approximate ensemble, wrong fits, non-convergence), so the console sees them too.
+/// carry (how the ensemble was computed, wrong fits, non-convergence), so the console sees
+/// them too.
 fn response_message(summary: &str, notes: &[String]) -> String {
     let mut m = summary.to_string();
     for n in notes {
@@ -103,6 +103,7 @@ fn response_message(summary: &str, notes: &[String]) -> String {
     m
 }
 
+/// Run one computation (on a worker thread).
 pub fn compute(base: &PlanBase, swab_robot: Vec<Point3>, alpha: f64, nr: usize, methods: Methods, seed: u64, frame: &str, image_frame: &str, stamp_ns: i64, progress: Arc<AtomicU64>) -> Result<ComputeOutputs, String> {
     let start = Instant::now();
     let mut config = base.config.clone();
