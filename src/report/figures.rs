@@ -196,23 +196,21 @@ pub fn calibration_png(path: &Path, rows: &[crate::validate::CalibrationRow]) ->
     root.present().map_err(|e| perr(path, e))
 }
 
-/// Thickness map of each margin surface: every vertex at its direction from the tumor centre
-/// (longitude, latitude; LPS, latitude towards superior), coloured by local thickness.
-pub fn thickness_png(path: &Path, surfaces: &[(Method, &crate::report::MarginSurface)], centre: &Point3) -> Result<(), OutputError> {
+/// Thickness map of each margin: its thickness by direction from the tumor centre
+/// (longitude, latitude; LPS, latitude towards superior; [`crate::report::ThicknessMap`]).
+pub fn thickness_png(path: &Path, maps: &[(Method, crate::report::ThicknessMap)]) -> Result<(), OutputError> {
     let text = fonts_available();
-    let n = surfaces.len().max(1) as u32;
+    let n = maps.len().max(1) as u32;
     let (w, ph) = (900u32, 470u32);
     let root = BitMapBackend::new(path, (w, ph * n + 50)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| perr(path, e))?;
-    let tmax = surfaces.iter().flat_map(|(_, s)| s.thickness_mm.iter().copied()).filter(|t| t.is_finite()).fold(0.0, f64::max).max(0.1);
-    let colour = |t: f64| {
-        // Dark blue (thin) → yellow (thick).
-        let u = (t / tmax).clamp(0.0, 1.0);
-        RGBColor((30.0 + 225.0 * u) as u8, (30.0 + 190.0 * u.sqrt()) as u8, (140.0 * (1.0 - u)) as u8)
-    };
+    let tmax = maps.iter().flat_map(|(_, m)| m.thickness_mm.iter().copied()).filter(|t| t.is_finite()).fold(0.0, f64::max).max(0.1);
+    // Viridis (perceptually uniform, readable without colour vision), 0 mm to the thickest;
+    // only finite values reach it (its interpolation cannot take NaN).
+    let colour = |t: f64| ColorMap::<RGBColor, f64>::get_color(&ViridisRGB, (t / tmax).clamp(0.0, 1.0));
     let (top, bar) = root.split_vertically(ph * n);
     let panels = top.split_evenly((n as usize, 1));
-    for ((method, surf), area) in surfaces.iter().zip(panels) {
+    for ((method, map), area) in maps.iter().zip(panels) {
         let mut chart = ChartBuilder::on(&area);
         chart.margin(10);
         if text {
@@ -222,28 +220,10 @@ pub fn thickness_png(path: &Path, surfaces: &[(Method, &crate::report::MarginSur
         if text {
             chart.configure_mesh().disable_mesh().x_desc("longitude (deg, from L towards P)").y_desc("latitude (deg, S up)").draw().map_err(|e| perr(path, e))?;
         }
-        // Mean thickness per 2° × 2° cell of direction; cells without a vertex stay white.
-        const B: usize = 2;
-        let (nx, ny) = (360 / B, 180 / B);
-        let mut sum = vec![0.0f64; nx * ny];
-        let mut cnt = vec![0u32; nx * ny];
-        for (v, &t) in surf.mesh.vertices.iter().zip(&surf.thickness_mm) {
-            if !t.is_finite() {
-                continue;
-            }
-            let d: Vector3 = v - centre;
-            let r = d.norm().max(1e-9);
-            let lon = d.y.atan2(d.x).to_degrees();
-            let lat = (d.z / r).clamp(-1.0, 1.0).asin().to_degrees();
-            let i = (((lon + 180.0) / B as f64) as usize).min(nx - 1);
-            let j = (((lat + 90.0) / B as f64) as usize).min(ny - 1);
-            sum[i + nx * j] += t;
-            cnt[i + nx * j] += 1;
-        }
-        let cells = (0..nx * ny).filter(|&c| cnt[c] > 0).map(|c| {
-            let (i, j) = ((c % nx) as f64, (c / nx) as f64);
-            let (x0, y0) = (i * B as f64 - 180.0, j * B as f64 - 90.0);
-            Rectangle::new([(x0, y0), (x0 + B as f64, y0 + B as f64)], colour(sum[c] / cnt[c] as f64).filled())
+        let b = map.cell_deg;
+        let cells = map.thickness_mm.iter().enumerate().filter(|(_, t)| t.is_finite()).map(|(c, &t)| {
+            let (x0, y0) = ((c % map.nx) as f64 * b - 180.0, (c / map.nx) as f64 * b - 90.0);
+            Rectangle::new([(x0, y0), (x0 + b, y0 + b)], colour(t).filled())
         });
         chart.draw_series(cells).map_err(|e| perr(path, e))?;
     }

@@ -68,6 +68,52 @@ pub fn margin_surface(roi: &Roi, result: &GrowResult, tumor_target: &MeshTarget,
     MarginSurface { mesh, thickness_mm, point_risk }
 }
 
+/// A margin's thickness by direction from the tumor centre, on cells of `CELL_DEG` × `CELL_DEG`
+/// degrees of longitude (atan2(y, x), LPS) and latitude (towards +z, superior): row-major from
+/// (−180°, −90°), `NaN` where the ray misses the surface.
+pub struct ThicknessMap {
+    pub nx: usize,
+    pub ny: usize,
+    pub cell_deg: f64,
+    pub thickness_mm: Vec<f64>,
+}
+
+impl ThicknessMap {
+    pub const CELL_DEG: f64 = 2.0;
+
+    /// One ray per cell, through the cell's central direction, from outside the surface
+    /// inwards: the thickness where it first meets the surface (its outermost crossing),
+    /// measured as the vertices' thickness is, the distance to the tumor surface. Every cell
+    /// gets a value whatever its solid angle; binning the surface's vertices by direction
+    /// instead left the cells near the poles (a 2° cell there spans a fraction of a voxel)
+    /// and scattered others empty.
+    pub fn new(surface: &TriMesh, tumor: &dyn Target, centre: &Point3) -> Self {
+        use parry3d_f64::query::{Ray, RayCast};
+        let cell_deg = Self::CELL_DEG;
+        let (nx, ny) = ((360.0 / cell_deg) as usize, (180.0 / cell_deg) as usize);
+        let reach = surface.vertices.iter().map(|v| (v - centre).norm()).fold(0.0, f64::max) + 1.0;
+        let mesh = if surface.is_empty() { None } else { parry3d_f64::shape::TriMesh::new(surface.vertices.clone(), surface.triangles.clone()).ok() };
+        let thickness_mm = (0..nx * ny)
+            .map(|c| {
+                let Some(mesh) = &mesh else { return f64::NAN };
+                let lon = ((c % nx) as f64 + 0.5) * cell_deg - 180.0;
+                let lat = ((c / nx) as f64 + 0.5) * cell_deg - 90.0;
+                let (lon, lat) = (lon.to_radians(), lat.to_radians());
+                let dir = crate::math::Vector3::new(lat.cos() * lon.cos(), lat.cos() * lon.sin(), lat.sin());
+                let ray = Ray::new(centre + dir * reach, -dir);
+                match mesh.cast_local_ray(&ray, reach, false) {
+                    Some(toi) => {
+                        let hit = ray.point_at(toi);
+                        (tumor.closest(&hit).0 - hit).norm()
+                    }
+                    None => f64::NAN,
+                }
+            })
+            .collect();
+        Self { nx, ny, cell_deg, thickness_mm }
+    }
+}
+
 fn mean_std(v: &[f64]) -> (f64, f64) {
     if v.is_empty() {
         return (f64::NAN, f64::NAN);
@@ -365,8 +411,9 @@ pub fn write_run(dir: &OutputDir, case: &Case, plan: &PlanResult, config: &Confi
     files.push("slices.png".into());
     figures::risk_png(&dir.path("risk.png"), &plan.margins, config.margin.alpha)?;
     files.push("risk.png".into());
-    let refs: Vec<(Method, &MarginSurface)> = kept_surfaces.iter().map(|(m, s)| (*m, s)).collect();
-    figures::thickness_png(&dir.path("thickness.png"), &refs, &centre)?;
+    let tumor_target = MeshTarget::new(&tumor_mesh)?;
+    let maps: Vec<(Method, ThicknessMap)> = kept_surfaces.iter().map(|(m, s)| (*m, ThicknessMap::new(&s.mesh, &tumor_target, &centre))).collect();
+    figures::thickness_png(&dir.path("thickness.png"), &maps)?;
     files.push("thickness.png".into());
     files.push("report.json".into());
     files.push("report.html".into());
@@ -465,5 +512,72 @@ mod tests {
             assert_eq!(n.iter().any(|x| x.contains("misses")), warns, "missed {missed}: {n:?}");
         }
         assert!(notes(&summary(Some(cal(2000, -0.01))), &config).is_empty(), "every member exact: nothing to note");
+    }
+
+    /// A UV sphere (`n` × `n`/2 cells) of `radius` around `c`, outward-facing.
+    fn uv_sphere(c: Point3, radius: f64, n: usize) -> TriMesh {
+        let m = n / 2;
+        let mut vertices = vec![c + crate::math::Vector3::z() * radius, c - crate::math::Vector3::z() * radius];
+        for j in 1..m {
+            let lat = std::f64::consts::PI * (j as f64 / m as f64 - 0.5);
+            for i in 0..n {
+                let lon = 2.0 * std::f64::consts::PI * i as f64 / n as f64;
+                vertices.push(c + crate::math::Vector3::new(lat.cos() * lon.cos(), lat.cos() * lon.sin(), lat.sin()) * radius);
+            }
+        }
+        let at = |j: usize, i: usize| (2 + (j - 1) * n + i % n) as u32;
+        let mut triangles = Vec::new();
+        for i in 0..n {
+            triangles.push([1, at(1, i + 1), at(1, i)]);
+            triangles.push([0, at(m - 1, i), at(m - 1, i + 1)]);
+            for j in 1..m - 1 {
+                triangles.push([at(j, i), at(j, i + 1), at(j + 1, i + 1)]);
+                triangles.push([at(j, i), at(j + 1, i + 1), at(j + 1, i)]);
+            }
+        }
+        TriMesh { vertices, triangles }
+    }
+
+    /// The tumor: a sphere of radius 10 mm at the origin, its closest point in closed form.
+    struct Ball;
+    impl Target for Ball {
+        fn closest(&self, p: &Point3) -> (Point3, crate::math::Vector3) {
+            let n = p.coords.normalize();
+            (Point3::from(n * 10.0), n)
+        }
+        fn size(&self) -> usize {
+            1
+        }
+    }
+
+    /// Every direction gets a thickness, poles included, and the directions are the ones the
+    /// axes say: a 12 mm margin sphere shifted 1 mm along +y around a 10 mm tumor is 3 mm thick
+    /// at longitude +90°, 1 mm at −90° and √(12² − 1) − 10 ≈ 1.96 mm towards either pole.
+    #[test]
+    fn the_thickness_map_has_a_value_in_every_direction_at_the_right_place() {
+        let surface = uv_sphere(Point3::new(0.0, 1.0, 0.0), 12.0, 240);
+        let map = ThicknessMap::new(&surface, &Ball, &Point3::origin());
+        assert_eq!((map.nx, map.ny, map.thickness_mm.len()), (180, 90, 180 * 90));
+        assert!(map.thickness_mm.iter().all(|t| t.is_finite()), "a direction without a thickness");
+        let at = |lon: f64, lat: f64| {
+            let i = ((lon + 180.0) / map.cell_deg) as usize;
+            let j = ((lat + 90.0) / map.cell_deg) as usize;
+            map.thickness_mm[i.min(map.nx - 1) + map.nx * j.min(map.ny - 1)]
+        };
+        // The thickness along direction u of the shifted sphere: the ray's exit at distance
+        // s = (u·o) + √((u·o)² − |o|² + R²) from the origin, minus the tumor radius.
+        let expect = |lon: f64, lat: f64| {
+            let (lon, lat) = ((lon + 1.0f64).to_radians(), (lat + 1.0f64).to_radians());
+            let uo = lat.cos() * lon.sin();
+            uo + (uo * uo - 1.0 + 144.0).sqrt() - 10.0
+        };
+        for (lon, lat) in [(90.0, 0.0), (-90.0, 0.0), (0.0, 0.0), (180.0, 0.0), (30.0, 88.0), (-150.0, -88.0), (60.0, 44.0)] {
+            let (got, want) = (at(lon, lat), expect(lon.min(178.0), lat));
+            assert!((got - want).abs() < 0.02, "lon {lon} lat {lat}: {got} vs {want}");
+        }
+        assert!(at(90.0, 0.0) > 2.9 && at(-90.0, 0.0) < 1.1);
+        // No surface: no thickness, and no panic.
+        let empty = ThicknessMap::new(&TriMesh::default(), &Ball, &Point3::origin());
+        assert!(empty.thickness_mm.iter().all(|t| t.is_nan()));
     }
 }
