@@ -73,10 +73,15 @@ fn bag_replay_compute_and_late_console() {
 }
 
 /// Without pedal gating the swab includes the tool's approach: the registration refuses it
-/// with its RMSE, and nothing is published.
+/// with its RMSE, and nothing is published. Before that the node sat idle for 5 s: it must
+/// have slept (under 1 % of a core, DDS threads included; polling every millisecond cost
+/// 2.2 %) and still answer the first request.
 #[test]
 fn an_ungated_swab_with_the_approach_motion_is_refused_clearly() {
     let r = scenario("ungated");
+    let idle = &r["idle_cpu"];
+    let share = idle["ticks"].as_f64().unwrap() / idle["hz"].as_f64().unwrap() / idle["seconds"].as_f64().unwrap();
+    assert!(share < 0.01, "an idle node used {:.1} % of a core", share * 100.0);
     assert_eq!(r["start"]["success"], true, "{}", r["start"]);
     let c = &r["compute"];
     let msg = c["message"].as_str().unwrap_or_default();

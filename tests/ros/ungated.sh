@@ -1,8 +1,14 @@
 source "$(dirname "$0")/lib.sh"
 # No pedal gating: recording from ~/start_swab takes every pose of the bag, the approach
 # motion before the pedal too. The registration must refuse that swab, not fit it.
-node n >/dev/null
+pid=$(node n)
 sleep 2
+# Idle: the node waits in epoll (CPU time of the whole process, DDS threads included).
+t0=$(awk '{print $14+$15}' "/proc/$pid/stat")
+sleep 5
+t1=$(awk '{print $14+$15}' "/proc/$pid/stat")
+result idle_cpu "{\"ticks\": $((t1 - t0)), \"hz\": $(getconf CLK_TCK), \"seconds\": 5}"
+# The first request after the idle period must still wake it.
 result start "$("$bin/safemargin_node" call start_swab --timeout 20)"
 "$bin/safemargin" bag play "$root/bags/phantom_swab" --rate 4 >&2
 # A refused computation exits non-zero; its answer is the result.

@@ -88,8 +88,8 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
     // A reader history of 1 s at 1 kHz: the loop may be starved for a moment while a
     // computation keeps every core busy, and KeepLast overwrites what was not yet taken.
     let cp_topic = node.create_topic(&name(&r(&p.measured_cp_topic))?, MessageTypeName::new("geometry_msgs", "PoseStamped"), &reliable(false, 1000)).map_err(|e| format!("{e:?}"))?;
-    let cp_sub = node.create_subscription::<PoseStamped>(&cp_topic, None).map_err(|e| format!("{e:?}"))?;
-    let gate_sub = if p.gate_topic.is_empty() {
+    let mut cp_sub = node.create_subscription::<PoseStamped>(&cp_topic, None).map_err(|e| format!("{e:?}"))?;
+    let mut gate_sub = if p.gate_topic.is_empty() {
         None
     } else {
         let t = node.create_topic(&name(&r(&p.gate_topic))?, MessageTypeName::new("sensor_msgs", "Joy"), &reliable(true, 100)).map_err(|e| format!("{e:?}"))?;
@@ -126,10 +126,29 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
             node.create_server::<$req, $resp>(mapping, &name(&r($n))?, &ServiceTypeName::new($pkg, $tn), sq.clone(), sq.clone()).map_err(|e| format!("{e:?}"))?
         };
     }
-    let srv_start = server!(TriggerRequest, TriggerResponse, "~/start_swab", "std_srvs", "Trigger");
-    let srv_stop = server!(TriggerRequest, TriggerResponse, "~/stop_swab", "std_srvs", "Trigger");
-    let srv_clear = server!(TriggerRequest, TriggerResponse, "~/clear_swab", "std_srvs", "Trigger");
-    let srv_compute = server!(ComputeMarginRequest, ComputeMarginResponse, "~/compute_margin", "safemargin", "ComputeMargin");
+    let mut srv_start = server!(TriggerRequest, TriggerResponse, "~/start_swab", "std_srvs", "Trigger");
+    let mut srv_stop = server!(TriggerRequest, TriggerResponse, "~/stop_swab", "std_srvs", "Trigger");
+    let mut srv_clear = server!(TriggerRequest, TriggerResponse, "~/clear_swab", "std_srvs", "Trigger");
+    let mut srv_compute = server!(ComputeMarginRequest, ComputeMarginResponse, "~/compute_margin", "safemargin", "ComputeMargin");
+    // The loop sleeps in epoll until a reader or a service has data (RustDDS signals each new
+    // sample; `take` and `receive_request` drain that signal before they read, so a sample
+    // that arrives after the last empty read always wakes the loop), or until the next timed
+    // duty: an idle node wakes 10 times a second instead of spinning every millisecond.
+    let mut poll = mio::Poll::new().map_err(|e| format!("epoll: {e}"))?;
+    {
+        use mio::{Interest, Token};
+        let reg = poll.registry();
+        let err = |e: std::io::Error| format!("registering a reader with epoll: {e}");
+        reg.register(&mut cp_sub, Token(0), Interest::READABLE).map_err(err)?;
+        if let Some(g) = gate_sub.as_mut() {
+            reg.register(g, Token(1), Interest::READABLE).map_err(err)?;
+        }
+        for (k, srv) in [&mut srv_start, &mut srv_stop, &mut srv_clear].into_iter().enumerate() {
+            reg.register(srv, Token(2 + k), Interest::READABLE).map_err(err)?;
+        }
+        reg.register(&mut srv_compute, Token(5), Interest::READABLE).map_err(err)?;
+    }
+    let mut events = mio::Events::with_capacity(64);
 
     // Replay source: messages in log-time order, fed through the same handlers.
     let mut replay: Vec<crate::bag::BagMessage> = match &opts.replay {
@@ -333,7 +352,19 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
         }
         publish_status(&core, &mut last_status);
         if !busy {
-            std::thread::sleep(Duration::from_millis(1));
+            // Timed duties: the latched topics' reader check and the swab cloud (2 Hz) and
+            // throttled status (5 Hz) ride on a 100 ms tick; a running computation (its
+            // result and progress) on 20 ms; a replay wakes when its next message is due.
+            let mut wait = Duration::from_millis(if pending_compute.is_some() { 20 } else { 100 });
+            if let Some(m) = replay.last() {
+                let due = Duration::from_secs_f64((m.log_time_ns.saturating_sub(replay_t0)) as f64 / 1e9 / rate);
+                wait = wait.min(due.saturating_sub(started.elapsed()));
+            }
+            if let Err(e) = poll.poll(&mut events, Some(wait)) {
+                if e.kind() != std::io::ErrorKind::Interrupted {
+                    return Err(format!("epoll: {e}"));
+                }
+            }
         }
     }
     tracing::info!("shutting down");
