@@ -289,7 +289,7 @@ impl Config {
             return Err(ConfigError::field("registration.target_points.fraction", x, "must be in (0, 1]"));
         }
         if let Some(h) = self.registration.ensemble_grid_mm {
-            if !(h >= 0.1 && h <= 5.0) {
+            if !(0.1..=5.0).contains(&h) {
                 return Err(ConfigError::field("registration.ensemble_grid_mm", h, "must be in [0.1, 5] mm (or null)"));
             }
         }

@@ -9,6 +9,9 @@
 //! entry point and `ARCHITECTURE.md` for the module map.
 
 #![forbid(unsafe_code)]
+// Checks of untrusted numbers are written `!(x <= limit)` on purpose: NaN fails every
+// comparison, so the negated form rejects it where `x > limit` would let it through.
+#![allow(clippy::neg_cmp_op_on_partial_ord, clippy::nonminimal_bool)]
 
 pub mod app;
 pub mod bag;

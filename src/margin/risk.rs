@@ -72,6 +72,7 @@ impl RiskModel {
 
     /// Mean true position and its covariance (without regularisation) of the displayed
     /// point `p`, in closed form: μ = Ā q, Σ_ab = Σ_kl q_k q_l Cov(A_ak, A_bl), q = [p; 1].
+    #[allow(clippy::needless_range_loop)] // the indices are the matrices' own
     pub fn position_stats(&self, p: &Point3) -> (Point3, Matrix3) {
         let q = [p.x, p.y, p.z, 1.0];
         let mut mu = [0.0; 3];

@@ -149,7 +149,7 @@ pub fn implant_tumor(kidney: &Mask, placement: &TumorPlacement, seed: u64) -> Re
     }
     let (_, surface) = best.ok_or_else(|| VolumeError::Geometry("no kidney surface along the tumor site direction".into()))?;
     let centre = surface - dir * placement.depth_mm;
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x7475_6d6f_72);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x74_756d_6f72);
     let orient = UnitQuat::from_scaled_axis(Vector3::new(rng.random::<f64>(), rng.random::<f64>(), rng.random::<f64>()) * 0.8);
     let lobes: Vec<(Vector3, f64)> = (0..5)
         .map(|_| (Vector3::new(rng.random::<f64>() - 0.5, rng.random::<f64>() - 0.5, rng.random::<f64>() - 0.5).normalize(), rng.random::<f64>() * 2.0 - 1.0))
@@ -245,7 +245,7 @@ pub struct SimulatedSwab {
 
 /// A fixed, arbitrary robot base pose relative to the CT (seeded).
 pub fn ground_truth_robot_from_image(seed: u64) -> Iso3 {
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x726f_626f_74);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x72_6f62_6f74);
     let axis = Vector3::new(rng.random::<f64>() - 0.5, rng.random::<f64>() - 0.5, rng.random::<f64>() - 0.5).normalize();
     let angle = 0.4 + rng.random::<f64>();
     let t = Vector3::new(120.0, -40.0, 310.0) + Vector3::new(rng.random::<f64>(), rng.random::<f64>(), rng.random::<f64>()) * 20.0;

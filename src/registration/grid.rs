@@ -553,8 +553,8 @@ mod tests {
         let (u1, v1, w1) = (1.0 - u, 1.0 - v, 1.0 - w);
         let mut acc = [0.0f32; 4];
         for (off, wt) in [(0, u1 * v1 * w1), (1, u * v1 * w1), (nx, u1 * v * w1), (nx + 1, u * v * w1), (nxy, u1 * v1 * w), (nxy + 1, u * v1 * w), (nxy + nx, u1 * v * w), (nxy + nx + 1, u * v * w)] {
-            for c in 0..4 {
-                acc[c] += wt * g.field[base + off][c];
+            for (a, f) in acc.iter_mut().zip(g.field[base + off]) {
+                *a += wt * f;
             }
         }
         if acc[0].is_nan() {

@@ -204,7 +204,7 @@ fn layout(h: &NrrdHeader, path: &Path) -> Result<Layout, VolumeError> {
     if sizes.len() != dim {
         return Err(herr(path, "sizes", format!("{} values for dimension {dim}", sizes.len())));
     }
-    if sizes.iter().any(|&s| s == 0) {
+    if sizes.contains(&0) {
         return Err(herr(path, "sizes", format!("{sizes:?} has a zero size")));
     }
     let total = sizes.iter().try_fold(1usize, |a, &s| a.checked_mul(s)).filter(|&n| n <= MAX_VOXELS);

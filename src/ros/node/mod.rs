@@ -103,8 +103,23 @@ fn response_message(summary: &str, notes: &[String]) -> String {
     m
 }
 
+/// What one computation is asked: the swab (robot frame), the request's checked values, and
+/// the frames and stamp of what it publishes.
+pub struct Job {
+    pub swab_robot: Vec<Point3>,
+    pub alpha: f64,
+    pub nr: usize,
+    pub methods: Methods,
+    pub seed: u64,
+    pub frame: String,
+    pub image_frame: String,
+    pub stamp_ns: i64,
+}
+
 /// Run one computation (on a worker thread).
-pub fn compute(base: &PlanBase, swab_robot: Vec<Point3>, alpha: f64, nr: usize, methods: Methods, seed: u64, frame: &str, image_frame: &str, stamp_ns: i64, progress: Arc<AtomicU64>) -> Result<ComputeOutputs, String> {
+pub fn compute(base: &PlanBase, job: Job, progress: Arc<AtomicU64>) -> Result<ComputeOutputs, String> {
+    let Job { swab_robot, alpha, nr, methods, seed, frame, image_frame, stamp_ns } = job;
+    let (frame, image_frame) = (frame.as_str(), image_frame.as_str());
     let start = Instant::now();
     let mut config = base.config.clone();
     config.margin.alpha = alpha;
@@ -271,7 +286,7 @@ impl NodeCore {
         if n < self.params.min_points {
             return Err(refuse(format!("too few swab points: {n} (need at least {})", self.params.min_points)));
         }
-        let points = self.recorder.points().to_vec();
+        let swab_robot = self.recorder.points().to_vec();
         let frame = if self.params.frame_id.is_empty() { self.recorder.frame().unwrap_or(&self.last_frame).to_string() } else { self.params.frame_id.clone() };
         let image_frame = self.params.image_frame.clone();
         self.progress.store(0, Ordering::Relaxed);
@@ -280,7 +295,7 @@ impl NodeCore {
         self.state = "computing";
         tracing::info!("computing ({methods:?}) from {n} swab points, Nr {nr}, alpha {alpha}");
         self.job = Some(std::thread::spawn(move || {
-            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| compute(&base, points, alpha, nr, methods, seed, &frame, &image_frame, stamp_ns, progress)))
+            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| compute(&base, Job { swab_robot, alpha, nr, methods, seed, frame, image_frame, stamp_ns }, progress)))
                 .unwrap_or_else(|_| Err("internal error during the computation".into()))
         }));
         Ok(())
@@ -356,7 +371,8 @@ mod tests {
             config.registration.ensemble_grid_mm = grid;
             config.registration.ensemble_grid_calibration = calibration;
             let base = PlanBase { case: case.clone(), guess: swab.initial_guess, config };
-            let out = compute(&base, swab.points_robot.clone(), 0.1, 200, Methods::Variable, 3, "psm1", "image", 1, Arc::new(AtomicU64::new(0))).unwrap();
+            let job = Job { swab_robot: swab.points_robot.clone(), alpha: 0.1, nr: 200, methods: Methods::Variable, seed: 3, frame: "psm1".into(), image_frame: "image".into(), stamp_ns: 1 };
+            let out = compute(&base, job, Arc::new(AtomicU64::new(0))).unwrap();
             let m = &out.response.message;
             assert!(out.response.success && m.starts_with("variable margin: risk"), "{m}");
             assert_eq!(m.contains(raw), grid.is_some() && calibration == 0, "{m}");
