@@ -93,7 +93,10 @@ impl ThicknessMap {
         let (nx, ny) = ((360.0 / cell_deg) as usize, (180.0 / cell_deg) as usize);
         let reach = surface.vertices.iter().map(|v| (v - centre).norm()).fold(0.0, f64::max) + 1.0;
         let mesh = if surface.is_empty() { None } else { parry3d_f64::shape::TriMesh::new(surface.vertices.clone(), surface.triangles.clone()).ok() };
+        // In parallel over cells (an indexed collect: the same map whatever the threads).
+        use rayon::prelude::*;
         let thickness_mm = (0..nx * ny)
+            .into_par_iter()
             .map(|c| {
                 let Some(mesh) = &mesh else { return f64::NAN };
                 let lon = ((c % nx) as f64 + 0.5) * cell_deg - 180.0;
