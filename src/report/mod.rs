@@ -337,8 +337,15 @@ fn margin_segment_name(m: Method) -> &'static str {
     }
 }
 
-/// The tumor surface and, per grown margin, its surface (thickness, point risk) and metrics.
-pub fn surfaces(plan: &PlanResult, config: &Config) -> Result<(TriMesh, Vec<(MarginSurface, MarginMetrics)>)> {
+/// The tumor surface (and its closest-point search), and per grown margin its surface
+/// (thickness, point risk) and metrics.
+pub struct Surfaces {
+    pub tumor: TriMesh,
+    pub tumor_target: MeshTarget,
+    pub margins: Vec<(MarginSurface, MarginMetrics)>,
+}
+
+pub fn surfaces(plan: &PlanResult, config: &Config) -> Result<Surfaces> {
     let tumor_mesh = tumor_surface(&plan.roi);
     let tumor_target = MeshTarget::new(&tumor_mesh)?;
     let out = plan
@@ -350,7 +357,7 @@ pub fn surfaces(plan: &PlanResult, config: &Config) -> Result<(TriMesh, Vec<(Mar
             (surf, m)
         })
         .collect();
-    Ok((tumor_mesh, out))
+    Ok(Surfaces { tumor: tumor_mesh, tumor_target, margins: out })
 }
 
 /// Write every output of a planning run into `dir` (a temporary directory that the caller
@@ -384,7 +391,7 @@ pub fn write_run(dir: &OutputDir, case: &Case, plan: &PlanResult, config: &Confi
     nifti_io::write_labelmap(&dir.path("margin.nii.gz"), &vols.geometry, &labels)?;
     files.push("margin.nii.gz".into());
     // Meshes.
-    let (tumor_mesh, surfaces) = surfaces(plan, config)?;
+    let Surfaces { tumor: tumor_mesh, tumor_target, margins: surfaces } = surfaces(plan, config)?;
     mesh_io::write_stl(&dir.path("tumor.stl"), &tumor_mesh)?;
     files.push("tumor.stl".into());
     let mut all_metrics = Vec::new();
@@ -414,7 +421,6 @@ pub fn write_run(dir: &OutputDir, case: &Case, plan: &PlanResult, config: &Confi
     files.push("slices.png".into());
     figures::risk_png(&dir.path("risk.png"), &plan.margins, config.margin.alpha)?;
     files.push("risk.png".into());
-    let tumor_target = MeshTarget::new(&tumor_mesh)?;
     let maps: Vec<(Method, ThicknessMap)> = kept_surfaces.iter().map(|(m, s)| (*m, ThicknessMap::new(&s.mesh, &tumor_target, &centre))).collect();
     figures::thickness_png(&dir.path("thickness.png"), &maps)?;
     files.push("thickness.png".into());
@@ -569,13 +575,13 @@ mod tests {
         };
         // The thickness along direction u of the shifted sphere: the ray's exit at distance
         // s = (u·o) + √((u·o)² − |o|² + R²) from the origin, minus the tumor radius.
-        let expect = |lon: f64, lat: f64| {
+        let closed_form = |lon: f64, lat: f64| {
             let (lon, lat) = ((lon + 1.0f64).to_radians(), (lat + 1.0f64).to_radians());
             let uo = lat.cos() * lon.sin();
             uo + (uo * uo - 1.0 + 144.0).sqrt() - 10.0
         };
         for (lon, lat) in [(90.0, 0.0), (-90.0, 0.0), (0.0, 0.0), (180.0, 0.0), (30.0, 88.0), (-150.0, -88.0), (60.0, 44.0)] {
-            let (got, want) = (at(lon, lat), expect(lon.min(178.0), lat));
+            let (got, want) = (at(lon, lat), closed_form(lon.min(178.0), lat));
             assert!((got - want).abs() < 0.02, "lon {lon} lat {lat}: {got} vs {want}");
         }
         assert!(at(90.0, 0.0) > 2.9 && at(-90.0, 0.0) < 1.1);

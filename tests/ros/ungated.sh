@@ -4,9 +4,10 @@ source "$(dirname "$0")/lib.sh"
 pid=$(node n)
 sleep 2
 # Idle: the node waits in epoll (CPU time of the whole process, DDS threads included).
-t0=$(awk '{print $14+$15}' "/proc/$pid/stat")
+cpu_ticks() { awk '{print $14 + $15}' "/proc/$pid/stat"; } # user + system
+t0=$(cpu_ticks)
 sleep 5
-t1=$(awk '{print $14+$15}' "/proc/$pid/stat")
+t1=$(cpu_ticks)
 result idle_cpu "{\"ticks\": $((t1 - t0)), \"hz\": $(getconf CLK_TCK), \"seconds\": 5}"
 # The first request after the idle period must still wake it.
 result start "$("$bin/safemargin_node" call start_swab --timeout 20)"

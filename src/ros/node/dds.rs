@@ -157,6 +157,9 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
     };
     replay.reverse();
     let replay_t0 = replay.last().map(|m| m.log_time_ns).unwrap_or(0);
+    let rate = if opts.replay_rate > 0.0 { opts.replay_rate } else { 1.0 };
+    // When a replayed message is due, from the start of the replay.
+    let due = |m: &crate::bag::BagMessage| Duration::from_secs_f64((m.log_time_ns.saturating_sub(replay_t0)) as f64 / 1e9 / rate);
     let started = Instant::now();
     let cp_name = r(&p.measured_cp_topic);
     let gate_name = (!p.gate_topic.is_empty()).then(|| r(&p.gate_topic));
@@ -210,10 +213,8 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
             }
         }
         // Replay at the original timing.
-        let rate = if opts.replay_rate > 0.0 { opts.replay_rate } else { 1.0 };
         while let Some(m) = replay.last() {
-            let due = Duration::from_secs_f64((m.log_time_ns.saturating_sub(replay_t0)) as f64 / 1e9 / rate);
-            if started.elapsed() < due {
+            if started.elapsed() < due(m) {
                 break;
             }
             let Some(m) = replay.pop() else { break };
@@ -357,8 +358,7 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
             // result and progress) on 20 ms; a replay wakes when its next message is due.
             let mut wait = Duration::from_millis(if pending_compute.is_some() { 20 } else { 100 });
             if let Some(m) = replay.last() {
-                let due = Duration::from_secs_f64((m.log_time_ns.saturating_sub(replay_t0)) as f64 / 1e9 / rate);
-                wait = wait.min(due.saturating_sub(started.elapsed()));
+                wait = wait.min(due(m).saturating_sub(started.elapsed()));
             }
             if let Err(e) = poll.poll(&mut events, Some(wait)) {
                 if e.kind() != std::io::ErrorKind::Interrupted {

@@ -130,7 +130,7 @@ pub fn compute(base: &PlanBase, job: Job, progress: Arc<AtomicU64>) -> Result<Co
     let swab_copy = swab_robot.clone();
     let plan = Plan { case: base.case.clone(), swab_robot, guess: base.guess, config: config.clone(), truth: None };
     let result = plan.run(&Counter(progress)).map_err(|e| e.to_string())?;
-    let (tumor, surfaces) = crate::report::surfaces(&result, &config).map_err(|e| e.to_string())?;
+    let crate::report::Surfaces { tumor, margins: surfaces, .. } = crate::report::surfaces(&result, &config).map_err(|e| e.to_string())?;
     let robot_from_image = result.nominal.image_from_robot.inverse();
     let elapsed = start.elapsed().as_secs_f64();
     let (first_surface, first_metrics) = surfaces.first().ok_or("no margin computed")?;
