@@ -22,14 +22,15 @@ registration:
   target_points:               # point_to_point only: random target vertices (both null: all)
     count: null
     fraction: null
-  ensemble_grid_mm: null       # point_to_plane ensemble: O(1) signed-distance grid cell in mm, e.g. 1.0
-                               # (~40x faster ICP; null: exact search, the bit-for-bit reference)
+  ensemble_grid_mm: 1.0        # point_to_plane ensemble: O(1) signed-distance grid cell (mm), ~40x
+                               # faster ICP; null: exact search for every member (the bit-for-bit
+                               # reference, about a minute for 25 000 members)
   ensemble_grid_calibration: 250  # with the grid: members also registered exactly and kept; every
                                # other member carries one of their exact-minus-grid differences,
                                # so the risk matches the exact ensemble's within Monte-Carlo error.
                                # 0: raw grid (spread ~2 % small, risk 13-18 % low: not for planning)
 ensemble:
-  n_registrations: 2000        # Nr, [1, 1000000]
+  n_registrations: 25000       # Nr, [1, 1000000]; alpha * Nr must be at least 20
   noise_sd_mm: 1.0             # fresh N(0, sigma^2 I) noise added to every swab point
   bootstrap: false             # resample the swab points with replacement per member
   perturb_rotation_deg: [5.0, 5.0, 5.0]    # start perturbation half-ranges (rotation vector)
@@ -38,12 +39,16 @@ ensemble:
 margin:
   alpha: 0.01                  # risk tolerance, (0, 1)
   f_max: 0.8                   # largest fraction moved per iteration, (0, 1]
-  stop_on_upper_bound: false   # stop on the Wilson 95 % upper bound instead of the estimate
-  corners: false               # test the 8 voxel corners instead of the centre
+  stop_on_upper_bound: true    # stop when the one-sided 95 % Clopper-Pearson upper bound of the
+                               # risk is <= alpha (false: when the estimate is)
+  criterion: surface           # surface: tumor left behind when a shell voxel's cube, moved by the
+                               # member, meets a tumor voxel's cube (touching counts) | centre: its
+                               # centre lands in a tumor voxel (half a voxel optimistic)
   nearest_rule: mahalanobis    # mahalanobis (nearest in Mahalanobis distance) | euclidean (paper)
   transfer_base: at_risk       # at_risk (voxels that can hit) | shell (paper)
   max_iterations: 5000
   exclude_wrong_fits: false    # true: leave wrong-fit members out of the risk (stated in the report)
+  quantisation_variance: false # true: add h^2/12 per axis to the ranking covariance (the old rule)
   methods: both                # variable | uniform | both
 report:
   calibration: null             # a `safemargin validate` validate.json to show in report.html

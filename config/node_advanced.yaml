@@ -12,7 +12,7 @@ safemargin:
       phantom_seed: 1
     engine_config: ""         # safemargin engine YAML (config/advanced.yaml format)
     risk_tolerance: 0.01      # default alpha of ~/compute_margin
-    n_registrations: 1000     # default Nr
+    n_registrations: 25000    # default Nr (risk_tolerance * Nr >= 20)
     method: both              # default method: variable | uniform | both
     seed: 1                   # default ensemble seed
     measured_cp_topic: /PSM1/measured_cp   # geometry_msgs/msg/PoseStamped, metres

@@ -8,7 +8,7 @@ if [ -z "${SAFEMARGIN_IN_NETNS:-}" ]; then
   SAFEMARGIN_IN_NETNS=1 exec "$here/netns.sh" env SAFEMARGIN_IN_NETNS=1 bash "$here/demo_ros.sh" "$@"
 fi
 source "$here/common.sh"
-alpha=0.05; nr=300; rate=4
+alpha=0.05; nr=400; rate=4
 while [ $# -gt 0 ]; do
   case "$1" in
     --alpha) alpha="$2"; shift 2;;

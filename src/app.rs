@@ -8,7 +8,7 @@ use serde::Serialize;
 use crate::config::{Config, Preset};
 use crate::error::{ConfigError, Error, InputError, Result};
 use crate::margin::grow::risk_of_margin;
-use crate::margin::risk::wilson_upper;
+use crate::margin::risk::{upper_bound_95, Criterion};
 use crate::margin::Roi;
 use crate::mesh::io as mesh_io;
 use crate::phantom::{simulate_swab, SwabOptions, TumorPlacement};
@@ -195,12 +195,15 @@ pub struct CheckSummary {
     pub hits: usize,
     pub risk: f64,
     pub risk_upper_95: f64,
+    pub criterion: Criterion,
     pub alpha: Option<f64>,
 }
 
 /// The risk of an existing margin (`<run>/margin.seg.nrrd`, segment `segment`) under another
 /// ensemble (`ensemble.csv` format).
-pub fn check(run_dir: &Path, ensemble_csv: &Path, segment: &str, corners: Option<bool>) -> Result<CheckSummary> {
+/// Scored by `criterion` (the physical surface criterion unless asked otherwise, whatever
+/// the run was grown with).
+pub fn check(run_dir: &Path, ensemble_csv: &Path, segment: &str, criterion: Criterion) -> Result<CheckSummary> {
     let seg_path = run_dir.join("margin.seg.nrrd");
     let seg = Segmentation::load(&seg_path)?;
     let tumor = seg.mask(&SegmentSelector::Name("tumor".into()))?;
@@ -214,11 +217,10 @@ pub fn check(run_dir: &Path, ensemble_csv: &Path, segment: &str, corners: Option
     }
     let report: Option<serde_json::Value> = std::fs::read_to_string(run_dir.join("report.json")).ok().and_then(|t| serde_json::from_str(&t).ok());
     let alpha = report.as_ref().and_then(|r| r.pointer("/config/margin/alpha")).and_then(|v| v.as_f64());
-    let corners = corners.unwrap_or_else(|| report.as_ref().and_then(|r| r.pointer("/config/margin/corners")).and_then(|v| v.as_bool()).unwrap_or(false));
     let ens = Ensemble::read_csv(ensemble_csv)?;
-    let model = crate::pipeline::risk_model(&ens, false, sp[0]);
+    let model = crate::pipeline::risk_model(&ens, false, sp[0], false);
     let roi = Roi::from_grid(g, tumor.data, vec![0; margin.data.len()], 0.0);
-    let (hits, n) = risk_of_margin(&roi, &model, &margin.data, corners)?;
+    let (hits, n) = risk_of_margin(&roi, &model, &margin.data, criterion)?;
     Ok(CheckSummary {
         run_dir: run_dir.to_path_buf(),
         segment: segment.into(),
@@ -226,7 +228,8 @@ pub fn check(run_dir: &Path, ensemble_csv: &Path, segment: &str, corners: Option
         members: n,
         hits,
         risk: hits as f64 / n as f64,
-        risk_upper_95: wilson_upper(hits, n),
+        risk_upper_95: upper_bound_95(hits, n),
+        criterion,
         alpha,
     })
 }

@@ -7,6 +7,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::ConfigError;
 use crate::margin::grow::{GrowOptions, TransferBase};
+use crate::margin::risk::Criterion;
 use crate::margin::NearestRule;
 use crate::registration::{EnsembleOptions, IcpMetric, IcpOptions, NominalOptions};
 
@@ -70,10 +71,11 @@ pub struct RegistrationConfig {
     /// Point-to-point only: the target vertices (randomly downsampled, reproducibly).
     pub target_points: TargetPoints,
     /// Point-to-plane ensemble: cell size (mm) of the O(1) signed-distance grid around the
-    /// swab (≈ 40× faster ICP). `null` (default) uses the exact closest point on the mesh.
-    /// The raw grid's members differ by ~0.07 mm RMS at the tumor and its spread is ~2 %
-    /// smaller, which under-reports the risk (6–31 % in our measurements); see
-    /// `ensemble_grid_calibration`.
+    /// swab (≈ 40× faster ICP; default 1 mm), calibrated by `ensemble_grid_calibration` exact
+    /// registrations. `null` registers every member with the exact closest point on the mesh
+    /// (the bit-for-bit reference; 25 000 members take about a minute). The raw grid's members
+    /// differ by ~0.07 mm RMS at the tumor and its spread is ~2 % smaller, which under-reports
+    /// the risk (6–31 % in our measurements) unless calibrated.
     pub ensemble_grid_mm: Option<f64>,
     /// With `ensemble_grid_mm`: this many members are also registered with the exact search
     /// and kept, and every other member carries one of their exact-minus-grid differences
@@ -84,7 +86,7 @@ pub struct RegistrationConfig {
 
 impl Default for RegistrationConfig {
     fn default() -> Self {
-        Self { icp: IcpOptions::default(), nominal: NominalOptions::default(), target_points: TargetPoints::ALL, ensemble_grid_mm: None, ensemble_grid_calibration: 250 }
+        Self { icp: IcpOptions::default(), nominal: NominalOptions::default(), target_points: TargetPoints::ALL, ensemble_grid_mm: Some(1.0), ensemble_grid_calibration: 250 }
     }
 }
 
@@ -103,13 +105,19 @@ pub struct MarginConfig {
     /// Risk tolerance α (probability of a positive margin accepted).
     pub alpha: f64,
     pub f_max: f64,
+    /// Stop on the one-sided 95 % Clopper–Pearson upper bound of the risk (default true).
     pub stop_on_upper_bound: bool,
-    pub corners: bool,
+    /// What counts as leaving tumor behind: `surface` (default, physical) or `centre`.
+    pub criterion: Criterion,
     pub nearest_rule: NearestRule,
     pub transfer_base: TransferBase,
     pub max_iterations: usize,
     /// Leave wrong-fit members out of the risk (default: keep them, conservative).
     pub exclude_wrong_fits: bool,
+    /// Add the voxel quantisation h²/12 to every axis of Σ(p) in the ranking (the rule of the
+    /// centre criterion; default false: the surface criterion models the voxels exactly, and
+    /// the ranking without it needed 3 % less margin at the same risk).
+    pub quantisation_variance: bool,
     pub methods: Methods,
 }
 
@@ -120,11 +128,12 @@ impl Default for MarginConfig {
             alpha: g.alpha,
             f_max: g.f_max,
             stop_on_upper_bound: g.stop_on_upper_bound,
-            corners: g.corners,
+            criterion: g.criterion,
             nearest_rule: g.nearest_rule,
             transfer_base: g.transfer_base,
             max_iterations: g.max_iterations,
             exclude_wrong_fits: false,
+            quantisation_variance: false,
             methods: Methods::Both,
         }
     }
@@ -136,12 +145,33 @@ impl MarginConfig {
             alpha: self.alpha,
             f_max: self.f_max,
             stop_on_upper_bound: self.stop_on_upper_bound,
-            corners: self.corners,
+            criterion: self.criterion,
             nearest_rule: self.nearest_rule,
             max_iterations: self.max_iterations,
             transfer_base: self.transfer_base,
         }
     }
+}
+
+/// The fewest expected positive members, α·Nr, an ensemble must have for its risk estimate
+/// (and its 95 % upper bound) to mean something at the tolerance.
+pub const MIN_EXPECTED_POSITIVES: f64 = 20.0;
+
+/// Refuse an ensemble too small for the tolerance: α·Nr < 20 (at α = 0.01, Nr ≥ 2000; at
+/// α = 0.001, Nr ≥ 20 000).
+pub fn check_members_for_alpha(alpha: f64, n_registrations: usize) -> Result<(), ConfigError> {
+    if alpha * n_registrations as f64 + 1e-9 < MIN_EXPECTED_POSITIVES {
+        return Err(ConfigError::field(
+            "ensemble.n_registrations",
+            n_registrations,
+            format!(
+                "too few registrations for the risk tolerance α = {alpha}: α·Nr = {:.1} must be at least {MIN_EXPECTED_POSITIVES} (use Nr ≥ {})",
+                alpha * n_registrations as f64,
+                (MIN_EXPECTED_POSITIVES / alpha).ceil() as u64
+            ),
+        ));
+    }
+    Ok(())
 }
 
 /// The whole configuration.
@@ -252,6 +282,7 @@ impl Config {
         if e.n_registrations == 0 || e.n_registrations > 1_000_000 {
             return Err(ConfigError::field("ensemble.n_registrations", e.n_registrations, "Nr must be in [1, 1000000]"));
         }
+        check_members_for_alpha(m.alpha, e.n_registrations)?;
         if !(e.noise_sd_mm >= 0.0 && e.noise_sd_mm <= 20.0) {
             return Err(ConfigError::field("ensemble.noise_sd_mm", e.noise_sd_mm, "must be in [0, 20] mm"));
         }

@@ -251,15 +251,22 @@ pub struct Plan {
     pub truth: Option<Iso3>,
 }
 
-/// The risk model of an ensemble on a grid of `spacing_mm` (voxel quantisation h²/12 added).
-/// Wrong fits are left out when asked; if every member was a wrong fit all are kept rather
-/// than claim no risk.
-pub fn risk_model(ens: &Ensemble, exclude_wrong_fits: bool, spacing_mm: f64) -> RiskModel {
+/// Variance (mm²) added to every axis of Σ(p) so that a degenerate ensemble (all members
+/// translations along one axis, say) still has an invertible covariance: a 0.001 mm standard
+/// deviation, far below any registration error.
+pub const VARIANCE_FLOOR_MM2: f64 = 1e-6;
+
+/// The risk model of an ensemble on a grid of `spacing_mm`: Σ(p) plus [`VARIANCE_FLOOR_MM2`],
+/// or plus the voxel quantisation h²/12 with `quantisation_variance` (the earlier rule, from
+/// when the risk was scored at voxel centres; the surface criterion models the voxels
+/// exactly). Wrong fits are left out when asked; if every member was a wrong fit all are
+/// kept rather than claim no risk.
+pub fn risk_model(ens: &Ensemble, exclude_wrong_fits: bool, spacing_mm: f64, quantisation_variance: bool) -> RiskModel {
     let mut affines = ens.true_from_displayed(exclude_wrong_fits);
     if affines.is_empty() {
         affines = ens.true_from_displayed(false);
     }
-    RiskModel::new(affines, spacing_mm.powi(2) / 12.0)
+    RiskModel::new(affines, if quantisation_variance { spacing_mm.powi(2) / 12.0 } else { VARIANCE_FLOOR_MM2 })
 }
 
 impl Plan {
@@ -296,16 +303,17 @@ impl Plan {
     /// II-B: the registration ensemble around the nominal registration. With point-to-plane
     /// ICP and `ensemble_grid_mm` set, members query the O(1) nearest-triangle grid, and the
     /// first `ensemble_grid_calibration` of them also the exact search: the ensemble is then
-    /// the calibrated grid ensemble ([`ensemble::calibrate`]; every member exact when the
-    /// calibration covers Nr, the raw grid when it is 0), returned with its diagnostics.
+    /// the calibrated grid ensemble ([`ensemble::calibrate`]; the exact ensemble, no grid built, when the
+    /// calibration covers Nr; the raw grid when it is 0), returned with its diagnostics.
     pub fn ensemble(&self, target: &dyn Target, nominal: &Nominal, progress: &dyn Progress) -> Result<(Ensemble, Option<GridCalibration>)> {
         let swab_image: Vec<Point3> = self.swab_robot.iter().map(|p| nominal.image_from_robot * p).collect();
         let reg = &self.config.registration;
+        let (opts, icp, seed) = (&self.config.ensemble, &reg.icp, self.config.seed);
+        // A calibration that covers every member is the exact ensemble: no grid to build.
         let grid = match (reg.icp.metric, reg.ensemble_grid_mm) {
-            (IcpMetric::PointToPlane, Some(h)) => Some(crate::registration::grid::GridTarget::around(&self.case.surface, &swab_image, self.ensemble_reach_mm(&swab_image), h, target)?),
+            (IcpMetric::PointToPlane, Some(h)) if reg.ensemble_grid_calibration < opts.n_registrations => Some(crate::registration::grid::GridTarget::around(&self.case.surface, &swab_image, self.ensemble_reach_mm(&swab_image), h, target)?),
             _ => None,
         };
-        let (opts, icp, seed) = (&self.config.ensemble, &reg.icp, self.config.seed);
         let calibration = grid.as_ref().map_or(0, |_| reg.ensemble_grid_calibration.min(opts.n_registrations));
         progress.phase("ensemble", (opts.n_registrations + calibration) as u64);
         let tick = || progress.tick();
@@ -345,7 +353,7 @@ impl Plan {
         let grid = &self.config.grid;
         let roi = Roi::new(&self.case.tumor, Some(&self.case.kidney), grid.spacing_mm, grid.roi_padding_mm)?;
         let exclude = self.config.margin.exclude_wrong_fits;
-        let model = risk_model(&ens, exclude, grid.spacing_mm);
+        let model = risk_model(&ens, exclude, grid.spacing_mm, self.config.margin.quantisation_variance);
         timings.distance_fields_s = t.elapsed().as_secs_f64();
 
         let methods: &[Method] = match self.config.margin.methods {

@@ -23,7 +23,7 @@ use statrs::distribution::{Beta, ContinuousCDF};
 use crate::config::Config;
 use crate::error::{OutputError, Result};
 use crate::margin::grow::{grow, risk_of_margin, Method};
-use crate::margin::risk::{count_hits_brute_force, sample_offsets, RiskModel};
+use crate::margin::risk::{count_hits_brute_force, Criterion, RiskModel};
 use crate::margin::Roi;
 use crate::math::Iso3;
 use crate::phantom::{simulate_swab, SwabOptions, TumorPlacement};
@@ -45,13 +45,12 @@ pub struct ValidateOptions {
 
 impl ValidateOptions {
     pub fn full() -> Self {
-        Self { surgeries: 200, n_registrations: 1000, alphas: vec![0.1, 0.05, 0.01, 0.001], out_of_sample: 10, swab: SwabOptions::default(), seed: 1 }
+        Self { surgeries: 200, n_registrations: 2000, alphas: vec![0.1, 0.05, 0.01], out_of_sample: 10, swab: SwabOptions::default(), seed: 1 }
     }
 
-    /// A reduced run (minutes): 40 surgeries, Nr 500, α ∈ {0.1, 0.05, 0.01}. (At Nr 300 the
-    /// variable margin under-grows: 10 of 40 positives at α = 0.1.)
+    /// A reduced run (minutes): 40 surgeries, Nr 2000, α ∈ {0.1, 0.05, 0.01}.
     pub fn quick() -> Self {
-        Self { surgeries: 40, n_registrations: 500, alphas: vec![0.1, 0.05, 0.01], out_of_sample: 3, ..Self::full() }
+        Self { surgeries: 40, out_of_sample: 3, ..Self::full() }
     }
 }
 
@@ -136,10 +135,10 @@ pub fn clopper_pearson(k: usize, n: usize) -> (f64, f64) {
 
 /// Is the truth a positive margin: does a voxel of `shell` truly lie inside the tumor, when
 /// a point truly at y is displayed at `displayed_from_true` · y?
-fn truly_positive(roi: &Roi, shell: &[u32], displayed_from_true: &Iso3, corners: bool) -> bool {
+fn truly_positive(roi: &Roi, shell: &[u32], displayed_from_true: &Iso3, criterion: Criterion) -> bool {
     let truth = RiskModel::new(vec![crate::registration::ensemble::affine12(&displayed_from_true.inverse())], 0.0);
     let pts: Vec<_> = shell.iter().map(|&i| roi.geometry.world_of(i as usize)).collect();
-    count_hits_brute_force(&truth, &pts, &sample_offsets(corners, roi.spacing_mm), &roi.tumor_lookup()) > 0
+    count_hits_brute_force(&truth, &pts, criterion, &roi.tumor_lookup()) > 0
 }
 
 /// Run the validation. `progress(done, total)` is called after each surgery.
@@ -148,6 +147,9 @@ pub fn run(config: &Config, opts: &ValidateOptions, progress: &dyn Fn(usize, usi
     if opts.surgeries == 0 || opts.n_registrations < 10 || opts.alphas.iter().any(|a| !(*a > 0.0 && *a < 1.0)) {
         return Err(crate::error::MarginError::Invalid("validate needs ≥ 1 surgery, Nr ≥ 10 and every α in (0, 1)".into()).into());
     }
+    for &a in &opts.alphas {
+        crate::config::check_members_for_alpha(a, opts.n_registrations)?;
+    }
     let start = std::time::Instant::now();
     let case = Case::phantom(&TumorPlacement::default(), opts.seed, config.surface.smoothing_iterations)?;
     let grid = &config.grid;
@@ -155,7 +157,7 @@ pub fn run(config: &Config, opts: &ValidateOptions, progress: &dyn Fn(usize, usi
     let c = case.tumor_centre();
     let mut cfg = config.clone();
     cfg.ensemble.n_registrations = opts.n_registrations;
-    let corners = cfg.margin.corners;
+    let criterion = cfg.margin.criterion;
     let mut plan = Plan { case, swab_robot: Vec::new(), guess: Iso3::identity(), config: cfg.clone(), truth: None };
     let (target, _) = plan.target()?;
     let mut registrations = Vec::new();
@@ -172,7 +174,7 @@ pub fn run(config: &Config, opts: &ValidateOptions, progress: &dyn Fn(usize, usi
         plan.truth = Some(truth_image_from_robot);
         let nominal = plan.register(target.as_ref())?;
         let (ens, _) = plan.ensemble(target.as_ref(), &nominal, &())?;
-        let model = crate::pipeline::risk_model(&ens, cfg.margin.exclude_wrong_fits, grid.spacing_mm);
+        let model = crate::pipeline::risk_model(&ens, cfg.margin.exclude_wrong_fits, grid.spacing_mm, cfg.margin.quantisation_variance);
         // Displayed position of a point truly at y: nominal · truth⁻¹ · y.
         let displayed_from_true = nominal.image_from_robot * truth_image_from_robot.inverse();
         let (mu, _, inv) = model.precision_at(&c);
@@ -191,7 +193,7 @@ pub fn run(config: &Config, opts: &ValidateOptions, progress: &dyn Fn(usize, usi
                 g.alpha = alpha;
                 let r = grow(&roi, &model, method, &g, None)?;
                 let volume = r.margin.iter().filter(|&&v| v != 0).count() as f64 * roi.voxel_volume_mm3() / 1000.0;
-                outcomes.push(SurgeryOutcome { surgery: s, method, alpha, positive: truly_positive(&roi, &r.shell, &displayed_from_true, corners), risk: r.risk, volume_cm3: volume });
+                outcomes.push(SurgeryOutcome { surgery: s, method, alpha, positive: truly_positive(&roi, &r.shell, &displayed_from_true, criterion), risk: r.risk, volume_cm3: volume });
                 margins.push((method, alpha, r.margin));
             }
         }
@@ -210,9 +212,9 @@ pub fn run(config: &Config, opts: &ValidateOptions, progress: &dyn Fn(usize, usi
         for k in 0..opts.out_of_sample {
             plan.config.seed = cfg.seed.wrapping_add(1_000_003 * (k as u64 + 1));
             let (ens, _) = plan.ensemble(target.as_ref(), &nominal, &())?;
-            let model = crate::pipeline::risk_model(&ens, cfg.margin.exclude_wrong_fits, grid.spacing_mm);
+            let model = crate::pipeline::risk_model(&ens, cfg.margin.exclude_wrong_fits, grid.spacing_mm, cfg.margin.quantisation_variance);
             for (j, (_, _, m)) in margins.iter().enumerate() {
-                let (hits, n) = risk_of_margin(&roi, &model, m, corners)?;
+                let (hits, n) = risk_of_margin(&roi, &model, m, criterion)?;
                 risks[j].push(hits as f64 / n.max(1) as f64);
             }
         }
@@ -314,10 +316,17 @@ mod tests {
         let roi = Roi::new(&case.tumor, Some(&case.kidney), 0.8, 8.0).unwrap();
         let solid: Vec<u8> = roi.dist_mm.iter().map(|&d| (d <= 2.0) as u8).collect();
         let shell = crate::margin::grow::shell_of(&roi, &solid).unwrap();
-        assert!(!truly_positive(&roi, &shell, &Iso3::identity(), false));
-        let shift = Iso3::translation(3.5, 0.0, 0.0);
-        assert!(truly_positive(&roi, &shell, &shift, false));
-        let small = Iso3::translation(1.0, 0.0, 0.0);
-        assert!(!truly_positive(&roi, &shell, &small, false));
+        for c in [Criterion::Surface, Criterion::Centre] {
+            assert!(!truly_positive(&roi, &shell, &Iso3::identity(), c));
+            let shift = Iso3::translation(3.5, 0.0, 0.0);
+            assert!(truly_positive(&roi, &shell, &shift, c));
+            let small = Iso3::translation(1.0, 0.0, 0.0);
+            assert!(!truly_positive(&roi, &shell, &small, c));
+        }
+        // A margin one voxel short of the tumor: the cut surface touches it (surface
+        // criterion) although no voxel centre is inside it.
+        let bare = crate::margin::grow::shell_of(&roi, &roi.tumor).unwrap();
+        assert!(truly_positive(&roi, &bare, &Iso3::identity(), Criterion::Surface));
+        assert!(!truly_positive(&roi, &bare, &Iso3::identity(), Criterion::Centre));
     }
 }

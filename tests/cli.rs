@@ -102,13 +102,18 @@ fn demo_prints_the_comparison_and_keeps_the_tolerance() {
         assert_eq!(c["risk"].as_f64(), m["risk"].as_f64(), "{} vs {}", c["segment"], m["method"]);
     }
     assert_eq!((both[0]["segment"].as_str(), both[1]["segment"].as_str()), (Some("margin"), Some("uniform margin")));
-    // The exact run carries no grid note; a run on the raw grid says it under-reports the
-    // risk, a run on the calibrated grid says how it was calibrated, in the terminal and in
-    // the report (text, JSON diagnostics, HTML).
+    // The default run is on the calibrated grid and says so; an exact run carries no grid
+    // note; a run on the raw grid says it under-reports the risk, one calibrated otherwise
+    // says how, in the terminal and in the report (text, JSON diagnostics, HTML).
     let caveat = "under-reports the positive-margin risk";
+    assert!(stdout.contains("calibrated by 250 exact registrations") && r["notes"].to_string().contains("calibrated by 250 exact registrations"), "{stdout}");
+    let exact_cfg = tmp().join("exact.yaml");
+    std::fs::write(&exact_cfg, "registration:\n  ensemble_grid_mm: null\n").unwrap();
+    let exact = tmp().join("demo-exact");
+    let e = ok(&["demo", "--out", exact.to_str().unwrap(), "--nr", "400", "--alpha", "0.05", "--quiet", "--config", exact_cfg.to_str().unwrap()]);
+    assert!(!e.contains("distance grid") && !report(&exact)["notes"].to_string().contains("distance grid"), "{e}");
+    assert!(report(&exact)["registration"]["grid_calibration"].is_null());
     let calibrated = "calibrated by 100 exact registrations";
-    assert!(!stdout.contains("distance grid") && !r["notes"].to_string().contains("distance grid"), "{stdout}");
-    assert!(r["registration"]["grid_calibration"].is_null());
     for (name, calibration, note) in [("raw", 0, caveat), ("calibrated", 100, calibrated)] {
         let grid_cfg = tmp().join(format!("grid-{name}.yaml"));
         std::fs::write(&grid_cfg, format!("registration:\n  ensemble_grid_mm: 1.0\n  ensemble_grid_calibration: {calibration}\n")).unwrap();
@@ -137,13 +142,15 @@ fn out_of_sample_risk_stays_within_binomial_noise() {
     ok(&["demo", "--out", a.to_str().unwrap(), "--seed", "11", "--nr", &nrs, "--alpha", &al, "--methods", "variable", "--quiet"]);
     ok(&["demo", "--out", b.to_str().unwrap(), "--seed", "12", "--nr", &nrs, "--alpha", &al, "--methods", "variable", "--quiet"]);
     let j: Value = serde_json::from_str(&ok(&["check", a.to_str().unwrap(), "--ensemble", b.join("ensemble.csv").to_str().unwrap(), "--json"])).unwrap();
+    let j = &j[0];
+    assert_eq!(j["criterion"], "surface");
     let risk = j["risk"].as_f64().unwrap();
     let limit = alpha + 3.0 * (alpha * (1.0 - alpha) / nr as f64).sqrt();
     assert_eq!(j["members"].as_u64(), Some(nr as u64));
     assert!(risk <= limit, "out-of-sample risk {risk} > {limit}");
     // Checked against its own ensemble the margin reproduces its in-sample risk exactly.
     let own: Value = serde_json::from_str(&ok(&["check", a.to_str().unwrap(), "--ensemble", a.join("ensemble.csv").to_str().unwrap(), "--json"])).unwrap();
-    assert_eq!(own["risk"].as_f64().unwrap(), report(&a)["margins"][0]["risk"].as_f64().unwrap());
+    assert_eq!(own[0]["risk"].as_f64().unwrap(), report(&a)["margins"][0]["risk"].as_f64().unwrap());
 }
 
 #[test]
@@ -190,7 +197,7 @@ fn real_kidney_with_implanted_tumor_end_to_end() {
     let c = |f: &str| case.join(f).to_str().unwrap().to_string();
     let stdout = ok(&[
         "plan", "--segmentation", &c("phantom.seg.nrrd"), "--swab", &c("swab.csv"), "--guess", &c("initial_guess.json"), "--truth", &c("ground_truth.json"),
-        "--out", out.to_str().unwrap(), "--nr", "300", "--alpha", "0.05", "--quiet",
+        "--out", out.to_str().unwrap(), "--nr", "400", "--alpha", "0.05", "--quiet",
     ]);
     assert!(stdout.contains("ground truth"), "{stdout}");
     let r = report(&out);
@@ -233,7 +240,7 @@ fn case_copy(name: &str, edit: impl Fn(&Path)) -> PathBuf {
 
 fn plan_args(case: &Path, out: &Path) -> Vec<String> {
     let c = |f: &str| case.join(f).to_str().unwrap().to_string();
-    vec!["plan".into(), "--segmentation".into(), c("phantom.seg.nrrd"), "--swab".into(), c("swab.csv"), "--guess".into(), c("initial_guess.json"), "--out".into(), out.to_str().unwrap().into(), "--nr".into(), "50".into(), "--alpha".into(), "0.1".into(), "--quiet".into()]
+    vec!["plan".into(), "--segmentation".into(), c("phantom.seg.nrrd"), "--swab".into(), c("swab.csv"), "--guess".into(), c("initial_guess.json"), "--out".into(), out.to_str().unwrap().into(), "--nr".into(), "200".into(), "--alpha".into(), "0.1".into(), "--quiet".into()]
 }
 
 fn plan_fails(case: &Path, extra: &[&str], expect: &[&str]) {
@@ -358,6 +365,8 @@ fn bad_parameters_and_unwritable_output_are_reported() {
     plan_fails(c, &["--alpha", "1.5"], &["margin.alpha", "1.5"]);
     plan_fails(c, &["--alpha", "0"], &["margin.alpha"]);
     plan_fails(c, &["--nr", "0"], &["ensemble.n_registrations", "0"]);
+    // Too few members for the tolerance: α·Nr < 20 names both.
+    plan_fails(c, &["--nr", "150"], &["ensemble.n_registrations", "150", "α = 0.1", "α·Nr = 15.0", "at least 20", "Nr ≥ 200"]);
     // An output path below a regular file cannot be created (root ignores permission bits).
     let file = tmp().join("a-file");
     std::fs::write(&file, "x").unwrap();
@@ -389,7 +398,7 @@ fn plan_accepts_a_nifti_labelmap_a_separate_tumor_file_and_an_stl_surface() {
     let tumor_file = dir.join("tumor_only.seg.nrrd");
     write_seg_nrrd(&tumor_file, &g, &[SegmentOut { name: "lesion", color: [1.0, 0.0, 0.0], mask: &tumor.data }]).unwrap();
     let c = |f: &str| case.join(f).to_str().unwrap().to_string();
-    let common = ["--swab", &c("swab.csv"), "--guess", &c("initial_guess.json"), "--nr", "100", "--alpha", "0.1", "--quiet", "--methods", "variable", "--json"];
+    let common = ["--swab", &c("swab.csv"), "--guess", &c("initial_guess.json"), "--nr", "200", "--alpha", "0.1", "--quiet", "--methods", "variable", "--json"];
     let run_json = |extra: &[&str], out: &str| -> Value {
         let out = dir.join(out);
         let mut a: Vec<&str> = vec!["plan", "--out", out.to_str().unwrap()];
@@ -424,7 +433,7 @@ fn plan_accepts_a_nifti_labelmap_a_separate_tumor_file_and_an_stl_surface() {
 fn sigkill_during_a_run_never_leaves_a_half_written_output() {
     let parent = tempfile::tempdir().unwrap();
     let out = parent.path().join("run");
-    let args = |o: &Path| -> Vec<String> { ["demo", "--nr", "400", "--overwrite", "--out", o.to_str().unwrap()].map(String::from).to_vec() };
+    let args = |o: &Path| -> Vec<String> { ["demo", "--nr", "400", "--alpha", "0.05", "--overwrite", "--out", o.to_str().unwrap()].map(String::from).to_vec() };
     let whole = |dir: &Path| -> Vec<String> {
         let mut v: Vec<String> = std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
         v.sort();

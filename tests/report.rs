@@ -17,7 +17,9 @@ fn ok(cmd: &mut Command) -> String {
 }
 
 fn demo(out: &Path, threads: usize) {
-    ok(bin().env("RAYON_NUM_THREADS", threads.to_string()).args(["demo", "--nr", "300", "--quiet", "--overwrite", "--out"]).arg(out));
+    // Nr 2000 at α 0.01 (α·Nr = 20): the calibrated grid ensemble, 250 exact members and 1750
+    // grid members moved by their exact differences.
+    ok(bin().env("RAYON_NUM_THREADS", threads.to_string()).args(["demo", "--nr", "2000", "--quiet", "--overwrite", "--out"]).arg(out));
 }
 
 fn chromium() -> PathBuf {
@@ -129,10 +131,10 @@ fn validate_keeps_the_promise_for_the_default_configuration() {
 
     // The evidence goes into a planning report on request.
     let run = dir.path().join("run");
-    ok(bin().args(["demo", "--nr", "200", "--quiet", "--out"]).arg(&run).arg("--calibration").arg(out.join("validate.json")));
+    ok(bin().args(["demo", "--nr", "200", "--alpha", "0.1", "--quiet", "--out"]).arg(&run).arg("--calibration").arg(out.join("validate.json")));
     let html = std::fs::read_to_string(run.join("report.html")).unwrap();
     assert!(html.contains("24 simulated surgeries"), "calibration evidence missing from report.html");
-    let e = String::from_utf8(bin().args(["demo", "--nr", "200", "--quiet", "--calibration", "/nonexistent/validate.json", "--out"]).arg(dir.path().join("x")).output().unwrap().stderr).unwrap();
+    let e = String::from_utf8(bin().args(["demo", "--nr", "200", "--alpha", "0.1", "--quiet", "--calibration", "/nonexistent/validate.json", "--out"]).arg(dir.path().join("x")).output().unwrap().stderr).unwrap();
     assert!(e.contains("report.calibration"), "{e}");
 }
 

@@ -11,6 +11,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use safemargin::app;
 use safemargin::config::{Config, Methods, Preset};
 use safemargin::margin::grow::Method;
+use safemargin::margin::risk::Criterion;
 use safemargin::margin::NearestRule;
 use safemargin::phantom::{SwabOptions, TumorPlacement, TumorShape, DEFAULT_EXPOSED_DIRECTION};
 use safemargin::pipeline::Progress;
@@ -136,16 +137,16 @@ enum Command {
         /// registrations.csv, validate.json).
         #[arg(long, default_value = "safemargin-validate")]
         out: PathBuf,
-        /// Reduced run: 40 surgeries, Nr 500, α ∈ {0.1, 0.05, 0.01}.
+        /// Reduced run: 40 surgeries (instead of 200), Nr 2000, α ∈ {0.1, 0.05, 0.01}.
         #[arg(long)]
         quick: bool,
         /// Simulated surgeries M (default 200, quick 40).
         #[arg(long)]
         surgeries: Option<usize>,
-        /// Nr per surgery (default 1000, quick 500).
+        /// Nr per surgery (default 2000; α·Nr must be at least 20 for every α).
         #[arg(long)]
         registrations: Option<usize>,
-        /// Comma-separated risk tolerances (default 0.1,0.05,0.01,0.001).
+        /// Comma-separated risk tolerances (default 0.1,0.05,0.01).
         #[arg(long, value_delimiter = ',')]
         alphas: Option<Vec<f64>>,
         /// Fresh ensembles for the out-of-sample check (default 10, quick 3).
@@ -160,13 +161,20 @@ enum Command {
         #[command(flatten)]
         common: Common,
     },
-    /// Risk of an existing margin under another ensemble.
+    /// Risk of an existing margin under another ensemble (out-of-sample validation).
     Check {
+        /// A run directory of `demo` or `plan` (its margin.seg.nrrd is scored).
         run_dir: PathBuf,
+        /// The ensemble to score it under (ensemble.csv format, e.g. another run's).
         #[arg(long)]
         ensemble: PathBuf,
+        /// Which margin of the run to score.
         #[arg(long, value_enum, default_value = "variable")]
         method: MethodArg,
+        /// What counts as leaving tumor behind (default: the physical surface criterion).
+        #[arg(long, value_enum, default_value = "surface")]
+        criterion: Criterion,
+        /// Print a JSON array on stdout, one object per margin scored.
         #[arg(long)]
         json: bool,
     },
@@ -245,20 +253,22 @@ enum RuleArg {
     Mahalanobis,
 }
 
-/// Options shared by `demo` and `plan`; each overrides the config file.
+/// Options shared by `demo`, `plan`, `validate` and `bench`; each overrides the config file.
 #[derive(Args)]
 struct Common {
     /// YAML configuration (any subset of keys; see config/).
     #[arg(long)]
     config: Option<PathBuf>,
+    /// Parameter set the config file and flags apply to: ours, or the paper's.
     #[arg(long, value_enum, default_value = "default")]
     preset: Preset,
+    /// Master seed of every random draw (ensemble noise, perturbations, downsampling).
     #[arg(long)]
     seed: Option<u64>,
-    /// Number of registrations Nr.
+    /// Number of registrations Nr (α·Nr must be at least 20).
     #[arg(long)]
     nr: Option<usize>,
-    /// Risk tolerance α.
+    /// Risk tolerance α: the accepted probability that tumor is left behind.
     #[arg(long)]
     alpha: Option<f64>,
     /// Measurement noise σ of the ensemble (mm).
@@ -267,18 +277,26 @@ struct Common {
     /// Working grid spacing (mm).
     #[arg(long)]
     spacing: Option<f64>,
+    /// ICP error metric of the registration and the ensemble.
     #[arg(long, value_enum)]
     metric: Option<MetricArg>,
+    /// Which tumor point a voxel's Mahalanobis distance is measured to (variable margin).
     #[arg(long, value_enum)]
     rule: Option<RuleArg>,
+    /// Which margins to grow.
     #[arg(long, value_enum)]
     methods: Option<MethodArg>,
+    /// What counts as leaving tumor behind: `surface` (the voxel cubes as displayed; the
+    /// default) or `centre` (voxel centres only: half a voxel optimistic, for comparison).
+    #[arg(long, value_enum)]
+    criterion: Option<Criterion>,
+    /// Stop growing when the risk estimate is ≤ α instead of its one-sided 95 % upper bound.
     #[arg(long)]
-    stop_on_upper_bound: bool,
-    #[arg(long)]
-    corners: bool,
+    stop_on_estimate: bool,
+    /// Leave the ensemble's wrong fits out of the risk (default: kept, conservative).
     #[arg(long)]
     exclude_wrong_fits: bool,
+    /// Resample the swab points with replacement in every ensemble member.
     #[arg(long)]
     bootstrap: bool,
     /// Show this `safemargin validate` summary (validate.json) in report.html.
@@ -332,8 +350,12 @@ impl Common {
                 MethodArg::Both => Methods::Both,
             };
         }
-        c.margin.stop_on_upper_bound |= self.stop_on_upper_bound;
-        c.margin.corners |= self.corners;
+        if self.stop_on_estimate {
+            c.margin.stop_on_upper_bound = false;
+        }
+        if let Some(k) = self.criterion {
+            c.margin.criterion = k;
+        }
         c.margin.exclude_wrong_fits |= self.exclude_wrong_fits;
         c.ensemble.bootstrap |= self.bootstrap;
         if let Some(p) = &self.calibration {
@@ -626,7 +648,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
             Ok(())
         }
-        Command::Check { run_dir, ensemble, method, json } => {
+        Command::Check { run_dir, ensemble, method, criterion, json } => {
             init_logging(json);
             let segments: &[&str] = match method {
                 MethodArg::Variable => &["margin"],
@@ -635,22 +657,20 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             };
             let mut all = Vec::new();
             for seg in segments {
-                all.push(app::check(&run_dir, &ensemble, seg, None)?);
+                all.push(app::check(&run_dir, &ensemble, seg, criterion)?);
             }
             if json {
-                // One method: the summary; both: an array of the two (variable first).
-                match all.as_slice() {
-                    [one] => println!("{}", serde_json::to_string_pretty(one)?),
-                    _ => println!("{}", serde_json::to_string_pretty(&all)?),
-                }
+                // Always an array, variable first.
+                println!("{}", serde_json::to_string_pretty(&all)?);
             } else {
                 for s in &all {
                     println!(
-                        "risk of '{}' in {} under {} ({} members): {:.4} (Wilson 95 % upper {:.4}){}",
+                        "risk of '{}' in {} under {} ({} members, {} criterion): {:.4} (one-sided 95 % upper bound {:.4}){}",
                         s.segment,
                         s.run_dir.display(),
                         s.ensemble.display(),
                         s.members,
+                        s.criterion,
                         s.risk,
                         s.risk_upper_95,
                         s.alpha.map(|a| format!("; tolerance α = {a}")).unwrap_or_default()

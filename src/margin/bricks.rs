@@ -1,31 +1,33 @@
 //! Shell voxels grouped into spatial bricks, for the per-member search of the first shell
 //! voxel that lands inside the tumor.
 //!
-//! For member A (x ↦ Lx + t) and a brick with centre c and radius r, every point x of the
-//! brick moves by at most |A c − c| + ‖L − I‖₂ (r + |o|) (o: the voxel sample offset). A
-//! voxel at distance d from the tumor can land inside only if d ≤ that displacement + the
-//! half diagonal of a tumor voxel. Whole bricks fail this test at the cost of one transform,
-//! so a member's search touches only the few bricks near where it moves the tissue.
-
+//! For member A (x ↦ Lx + t) and a brick with centre c and radius r, every point x of a
+//! voxel footprint in the brick (its centre, or its whole cube for the surface criterion, up
+//! to ρ from the voxel centre) moves by at most |A c − c| + ‖L − I‖₂ (r + ρ). A voxel at
+//! distance d from the tumor can reach it only if d ≤ that displacement + ρ + the half
+//! diagonal of a tumor voxel. Whole bricks fail this test at the cost of one transform, so a
+//! member's search touches only the few bricks near where it moves the tissue.
 //!
 //! Within a brick a member is a translation by its displacement at the brick centre, give or
-//! take ‖L − I‖₂ (r + |o|), a few hundredths of a millimetre. The shell and the tumor share one
-//! grid, so every voxel of the brick lands in the tumor voxel at its own grid position shifted
-//! by the same whole number of voxels per axis, or by one more or one less where the rounding
-//! is ambiguous. Whether the brick's voxels shifted by s hit the tumor is a property of the
-//! brick alone, computed once per shift s and brick (lazily, when a member first needs it):
-//! a member skips a brick unless one of its candidate shifts hits. Proving that a member hits
-//! nothing thus costs one table lookup per brick instead of one test per voxel.
+//! take ‖L − I‖₂ r, a few hundredths of a millimetre. The shell and the tumor share one grid,
+//! so every voxel of the brick can reach only the tumor voxels at its own grid position
+//! shifted by the same few whole numbers of voxels per axis. Whether the brick's voxels
+//! shifted by s fall on the tumor is a property of the brick alone, computed once per shift s
+//! and brick (lazily, when a member first needs it): a member skips a brick unless one of its
+//! candidate shifts hits. Proving that a member hits nothing thus costs one table lookup per
+//! brick instead of one test per voxel.
 //!
 //! Both bounds only skip voxels that cannot hit, so whether a member hits is exact; which
 //! hitting voxel it reports is the first in the search order: bricks the member moves towards
 //! the tumor first (deterministic, thread-independent).
 
 use std::collections::HashMap;
+
+use rayon::prelude::*;
 use std::sync::atomic::{AtomicU8, Ordering};
 use std::sync::OnceLock;
 
-use crate::margin::risk::{apply, TumorLookup};
+use crate::margin::risk::{apply, Criterion, TumorLookup};
 use crate::math::{Point3, Vector3};
 
 /// Edge of a brick, mm (rounded to whole voxels, at least 2).
@@ -87,7 +89,7 @@ const SHIFT_MISSES: u8 = 1;
 const SHIFT_HITS: u8 = 2;
 /// Shifts up to this displacement (mm) per axis are tabulated; a member moving a brick
 /// farther searches it voxel by voxel.
-const SHIFT_TABLE_MM: f64 = 3.0;
+const SHIFT_TABLE_MM: f64 = 1.6;
 
 /// The ‖L − I‖₂ of every member (spectral norm of its linear part minus identity).
 pub fn linear_deviation_norms(affines: &[[f64; 12]]) -> Vec<f64> {
@@ -255,14 +257,22 @@ impl Bricks {
 
 /// What a member's search needs besides the bricks.
 pub struct HitTest<'a> {
+    pub criterion: Criterion,
+    /// The members (A_i = E_i⁻¹, 3×4 row-major), their ‖L − I‖₂, and their views.
+    pub affines: &'a [[f64; 12]],
+    pub lin: Vec<f64>,
+    views: Vec<MemberView>,
     /// The tumor mask as bits (8× smaller than the byte mask, so it stays in cache).
     pub bits: Vec<u64>,
-    pub offsets: &'a [Vector3],
-    /// max |o| over the offsets.
+    /// The tumor dilated by one voxel (26-neighbourhood), as bits: under the surface
+    /// criterion a voxel whose moved centre's nearest voxel is outside it cannot meet the
+    /// tumor (one lookup decides most voxels).
+    dilated: Vec<u64>,
+    /// Farthest point of a voxel's footprint from its centre: 0 for the centre, the half
+    /// diagonal h√3/2 for the cube.
     pub offset_radius: f64,
-    /// Per axis, min and max of o/h over the offsets (voxel units; for the shift tables).
-    offset_span: [(f64, f64); 3],
-    /// Half diagonal of a tumor voxel (+ the corner offset when sampling corners).
+    /// How far from the nearest tumor voxel centre a footprint point may land and still
+    /// meet the tumor: the tumor voxel's half diagonal, plus the footprint's own.
     pub slack: f64,
     pub tumor: &'a TumorLookup<'a>,
     /// Consult the bricks' shift tables (always on outside tests; a test turns it off to
@@ -270,20 +280,86 @@ pub struct HitTest<'a> {
     pub use_shift_tables: bool,
 }
 
-impl<'a> HitTest<'a> {
-    /// The test for voxel samples at `offsets` against `tumor`, `slack` as documented above.
-    pub fn new(tumor: &'a TumorLookup<'a>, offsets: &'a [Vector3], slack: f64) -> Self {
+/// Slack (voxel units) that makes every floating-point tie count as touching.
+const TOUCH: f64 = 1e-9;
+
+/// A member as the search uses it: g(x) = (A x − origin)/h + ½ (the nearest voxel of A x is
+/// the floor of g(x)) and, for the surface criterion, the separating axes of a moved voxel
+/// cube against a grid voxel with their projected radii (index units; constant per member).
+struct MemberView {
+    g: [f64; 12],
+    /// Half extent per axis of a moved cube's bounding box, ½ Σ_j |L_aj| (+ TOUCH).
+    half: [f64; 3],
+    /// The 12 axes besides the grid's three: the moved cube's face normals and the 9 edge
+    /// cross products (unit length; degenerate ones dropped, the first `n_axes` used), with
+    /// r_moved + r_voxel + TOUCH.
+    axes: [([f64; 3], f64); 12],
+    n_axes: usize,
+    /// Every candidate voxel lies within one voxel of the nearest one (half < 1), so the
+    /// dilated tumor decides a miss in one lookup.
+    local: bool,
+}
+
+impl MemberView {
+    /// Member `a` on the grid of `tumor`.
+    fn new(a: &[f64; 12], criterion: Criterion, tumor: &TumorLookup) -> Self {
         let inv = 1.0 / tumor.spacing_mm;
-        let offset_span = [0, 1, 2].map(|a| offsets.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), o| (l.min(o[a] * inv), h.max(o[a] * inv))));
-        Self {
-            bits: bitset(tumor.tumor),
-            offsets,
-            offset_radius: offsets.iter().map(|o| o.norm()).fold(0.0, f64::max),
-            offset_span,
-            slack,
-            tumor,
-            use_shift_tables: true,
+        let o = tumor.origin;
+        let mut g = [0.0; 12];
+        for r in 0..3 {
+            for c in 0..3 {
+                g[4 * r + c] = a[4 * r + c] * inv;
+            }
+            g[4 * r + 3] = (a[4 * r + 3] - o[r]) * inv + 0.5;
         }
+        let mut half = [0.0; 3];
+        let mut axes = [([0.0; 3], 0.0); 12];
+        let mut n_axes = 0;
+        if criterion == Criterion::Surface {
+            // In index units the moved cube's edges are the columns of L.
+            let col = |j: usize| Vector3::new(a[j], a[4 + j], a[8 + j]);
+            let cols = [col(0), col(1), col(2)];
+            for (r, h) in half.iter_mut().enumerate() {
+                *h = 0.5 * (a[4 * r].abs() + a[4 * r + 1].abs() + a[4 * r + 2].abs()) + TOUCH;
+            }
+            let world = [Vector3::x(), Vector3::y(), Vector3::z()];
+            let faces = [cols[1].cross(&cols[2]), cols[2].cross(&cols[0]), cols[0].cross(&cols[1])];
+            let edges = world.iter().flat_map(|e| cols.iter().map(move |c| e.cross(c)));
+            for n in faces.into_iter().chain(edges) {
+                let Some(n) = n.try_normalize(1e-12) else { continue };
+                let r = 0.5 * cols.iter().map(|c| n.dot(c).abs()).sum::<f64>() + 0.5 * (n.x.abs() + n.y.abs() + n.z.abs()) + TOUCH;
+                axes[n_axes] = ([n.x, n.y, n.z], r);
+                n_axes += 1;
+            }
+        }
+        let local = half.iter().all(|&h| h < 1.0);
+        MemberView { g, half, axes, n_axes, local }
+    }
+}
+
+/// ⌊y⌋ without a libm call (baseline x86-64 has no rounding instruction).
+#[inline]
+fn ifloor(y: f64) -> i64 {
+    let t = y as i64;
+    t - ((t as f64) > y) as i64
+}
+
+impl<'a> HitTest<'a> {
+    /// The test of `criterion` against `tumor` for the members `affines`.
+    pub fn new(tumor: &'a TumorLookup<'a>, criterion: Criterion, affines: &'a [[f64; 12]]) -> Self {
+        let half_diagonal = tumor.spacing_mm * 3f64.sqrt() / 2.0;
+        let (offset_radius, slack) = match criterion {
+            Criterion::Centre => (0.0, half_diagonal),
+            Criterion::Surface => (half_diagonal, 2.0 * half_diagonal),
+        };
+        let bits = bitset(tumor.tumor);
+        let dilated = match criterion {
+            Criterion::Centre => Vec::new(),
+            Criterion::Surface => bitset(&dilate26(tumor.tumor, tumor.dims)),
+        };
+        let lin = linear_deviation_norms(affines);
+        let views = affines.par_iter().map(|a| MemberView::new(a, criterion, tumor)).collect();
+        Self { criterion, affines, lin, views, bits, dilated, offset_radius, slack: slack + 1e-9, tumor, use_shift_tables: true }
     }
 }
 
@@ -298,67 +374,116 @@ pub fn bitset(mask: &[u8]) -> Vec<u64> {
     bits
 }
 
-impl HitTest<'_> {
-    /// Member `a` composed with the tumor grid's world → index map, plus ½ so that the
-    /// nearest voxel is the floor: g(x) = (A x − origin)/spacing + ½.
-    fn grid_map(&self, a: &[f64; 12]) -> [f64; 12] {
-        let inv = 1.0 / self.tumor.spacing_mm;
-        let o = self.tumor.origin;
-        let mut g = [0.0; 12];
-        for r in 0..3 {
-            for c in 0..3 {
-                g[4 * r + c] = a[4 * r + c] * inv;
-            }
-            g[4 * r + 3] = (a[4 * r + 3] - o[r]) * inv + 0.5;
+/// The mask dilated by its 26-neighbourhood (separably: one voxel along x, then y, then z).
+pub fn dilate26(mask: &[u8], dims: [usize; 3]) -> Vec<u8> {
+    let mut cur: Vec<u8> = mask.iter().map(|&m| (m != 0) as u8).collect();
+    let strides = [1, dims[0], dims[0] * dims[1]];
+    for a in 0..3 {
+        let src = cur.clone();
+        for (v, out) in cur.iter_mut().enumerate() {
+            let c = (v / strides[a]) % dims[a];
+            let lo = c > 0 && src[v - strides[a]] != 0;
+            let hi = c + 1 < dims[a] && src[v + strides[a]] != 0;
+            *out |= (lo || hi) as u8;
         }
-        g
+    }
+    cur
+}
+
+#[inline]
+fn dot3(a: &[f64; 3], b: &[f64; 3]) -> f64 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+
+impl HitTest<'_> {
+    #[inline]
+    fn bit(bits: &[u64], v: usize) -> bool {
+        bits[v >> 6] >> (v & 63) & 1 != 0
     }
 
-    /// Does a sample of the voxel at `x` land in a tumor voxel under the member whose
-    /// [`HitTest::grid_map`] is `g`? (Same voxel as [`TumorLookup::contains`] of A x but for
-    /// an exact half-way point.)
+    /// Does the voxel displayed at `x` leave tumor behind under the member `m`? Centre: its
+    /// moved centre's nearest voxel is tumor (as [`TumorLookup::contains`] of A x but for an
+    /// exact half-way point). Surface: its moved cube meets a tumor voxel's cube
+    /// ([`crate::margin::risk::moved_cube_meets_cube`], the reference, decides the same).
     #[inline]
-    fn lands_inside(&self, g: &[f64; 12], x: &Point3) -> bool {
+    fn lands_inside(&self, m: &MemberView, x: &Point3) -> bool {
         let t = self.tumor;
-        self.offsets.iter().any(|o| {
-            let p = x + o;
-            let fi = g[0] * p.x + g[1] * p.y + g[2] * p.z + g[3];
-            let fj = g[4] * p.x + g[5] * p.y + g[6] * p.z + g[7];
-            let fk = g[8] * p.x + g[9] * p.y + g[10] * p.z + g[11];
-            if !(fi >= 0.0 && fj >= 0.0 && fk >= 0.0) {
+        let g = &m.g;
+        let f = [
+            g[0] * x.x + g[1] * x.y + g[2] * x.z + g[3],
+            g[4] * x.x + g[5] * x.y + g[6] * x.z + g[7],
+            g[8] * x.x + g[9] * x.y + g[10] * x.z + g[11],
+        ];
+        let dims = t.dims;
+        // Nothing within reach off the grid (NaN fails too).
+        if !(0..3).all(|a| f[a] > -1.0 - m.half[a] && f[a] < dims[a] as f64 + 1.0 + m.half[a]) {
+            return false;
+        }
+        let inside = |i: i64, j: i64, k: i64| i >= 0 && j >= 0 && k >= 0 && (i as usize) < dims[0] && (j as usize) < dims[1] && (k as usize) < dims[2];
+        let lin = |i: i64, j: i64, k: i64| i as usize + dims[0] * (j as usize + dims[1] * k as usize);
+        let n = [ifloor(f[0]), ifloor(f[1]), ifloor(f[2])];
+        if self.criterion == Criterion::Centre {
+            return inside(n[0], n[1], n[2]) && Self::bit(&self.bits, lin(n[0], n[1], n[2]));
+        }
+        if inside(n[0], n[1], n[2]) {
+            let v = lin(n[0], n[1], n[2]);
+            // The moved centre lies in that voxel's cube.
+            if Self::bit(&self.bits, v) {
+                return true;
+            }
+            if m.local && !Self::bit(&self.dilated, v) {
                 return false;
             }
-            let (i, j, k) = (fi as usize, fj as usize, fk as usize);
-            if i < t.dims[0] && j < t.dims[1] && k < t.dims[2] {
-                let v = i + t.dims[0] * (j + t.dims[1] * k);
-                self.bits[v >> 6] >> (v & 63) & 1 != 0
-            } else {
-                false
+        } else if m.local {
+            // Outside the grid by more than a voxel: nothing within reach (the tumor never
+            // touches the grid's edge).
+            if (0..3).any(|a| n[a] < -1 || n[a] > dims[a] as i64) {
+                return false;
             }
-        })
+        }
+        // Candidates: the voxels whose closed cube meets the moved cube's bounding box,
+        // |k − F| ≤ ½ + half per axis with F = f − ½.
+        let lo = [0, 1, 2].map(|a| -ifloor(1.0 + m.half[a] - f[a]));
+        let hi = [0, 1, 2].map(|a| ifloor(f[a] + m.half[a]));
+        for k in lo[2]..=hi[2] {
+            for j in lo[1]..=hi[1] {
+                for i in lo[0]..=hi[0] {
+                    if !inside(i, j, k) || !Self::bit(&self.bits, lin(i, j, k)) {
+                        continue;
+                    }
+                    let d = [f[0] - 0.5 - i as f64, f[1] - 0.5 - j as f64, f[2] - 0.5 - k as f64];
+                    if m.axes[..m.n_axes].iter().all(|(ax, r)| dot3(ax, &d).abs() <= *r) {
+                        return true;
+                    }
+                }
+            }
+        }
+        false
     }
 
-    /// Can a voxel of brick `b`, which member `a` (with ‖L − I‖₂ = `lin`) displaces by `v` at
+    /// Can a voxel of brick `b`, which member `m` (with ‖L − I‖₂ = `lin`) displaces by `v` at
     /// the brick's centre, land inside the tumor? `false` is a proof; `true` means the brick
-    /// must be searched. Grid index of a sample p = x + o under `a`:
-    /// f = ijk(x) + o/h + ½ + (v + (L − I)(p − c))/h, so floor(f) − ijk(x) lies per axis in
-    /// [⌊o/h + ½ + (v − ε)/h⌋, ⌊o/h + ½ + (v + ε)/h⌋] with ε = ‖L − I‖₂ (r + |o|).
-    fn brick_may_hit(&self, bricks: &Bricks, b: &Brick, v: &Vector3, lin: f64) -> bool {
+    /// must be searched. For a voxel x of the brick, g(x) = ijk(x) + ½ + w with
+    /// w = (v + (L − I)(x − c))/h within ε = ‖L − I‖₂ r / h of v/h per axis, so the voxels it
+    /// can reach are ijk(x) + s with, per axis, s ∈ [⌊½ + v/h − ε⌋, ⌊½ + v/h + ε⌋] (centre) or
+    /// s ∈ [⌈v/h − ε − ½ − half⌉, ⌊v/h + ε + ½ + half⌋] (surface: every voxel whose cube meets
+    /// the moved cube's bounding box).
+    fn brick_may_hit(&self, bricks: &Bricks, b: &Brick, m: &MemberView, v: &Vector3, lin: f64) -> bool {
         let r = bricks.shift_radius;
         let inv = 1.0 / self.tumor.spacing_mm;
         // 1e-7 voxel covers the rounding of the composed map (its entries are ≲ 1e3).
-        let eps = lin * (b.radius + self.offset_radius) * inv + 1e-7;
+        let eps = lin * b.radius * inv + 1e-7;
         let (mut lo, mut hi) = ([0i32; 3], [0i32; 3]);
         for a in 0..3 {
-            let (o_lo, o_hi) = self.offset_span[a];
-            let f_lo = v[a] * inv + 0.5 + o_lo - eps;
-            let f_hi = v[a] * inv + 0.5 + o_hi + eps;
-            if !(f_lo >= -(r as f64) && f_hi < (r + 1) as f64) {
+            let w = v[a] * inv;
+            let (l, h) = match self.criterion {
+                Criterion::Centre => (ifloor(0.5 + w - eps), ifloor(0.5 + w + eps)),
+                Criterion::Surface => (-ifloor(0.5 + m.half[a] + eps - w), ifloor(w + eps + 0.5 + m.half[a])),
+            };
+            if !(l >= -(r as i64) && h <= r as i64) {
                 return true;
             }
-            // floor for arguments ≥ −r (no libm call on baseline x86-64).
-            lo[a] = (f_lo + (r + 1) as f64) as i32 - (r + 1);
-            hi[a] = (f_hi + (r + 1) as f64) as i32 - (r + 1);
+            (lo[a], hi[a]) = (l as i32, h as i32);
         }
         let w = (2 * r + 1) as usize;
         let table = b.shifts.get_or_init(|| (0..w * w * w).map(|_| AtomicU8::new(SHIFT_UNKNOWN)).collect());
@@ -397,15 +522,15 @@ impl HitTest<'_> {
         })
     }
 
-    /// Visit every voxel that may land inside the tumor under `a` until `visit` returns true;
+    /// Visit every voxel that may land inside the tumor under member `member` until `visit` returns true;
     /// returns that voxel. Two passes over the bricks (by nearest voxel): first those the
     /// member moves towards the tumor (where its hits are), then the rest; within a brick,
     /// cells by nearest voxel, voxels by distance then index. The order only decides which
     /// hit is found first; every brick is visited unless a hit stops the search. `reach`
-    /// bounds the member's displacement anywhere (+ slack); `lin` is ‖L − I‖₂.
+    /// bounds the member's displacement anywhere (+ slack).
     /// [`Bricks::refresh`] must have run since the last change.
-    fn search(&self, bricks: &Bricks, a: &[f64; 12], reach: f64, lin: f64, mut visit: impl FnMut(f64, u32) -> bool) -> Option<(f64, u32)> {
-        let g = self.grid_map(a);
+    fn search(&self, bricks: &Bricks, member: usize, reach: f64, skip: impl Fn(u32) -> bool, mut visit: impl FnMut(f64, u32) -> bool) -> Option<(f64, u32)> {
+        let (a, m, lin) = (&self.affines[member], &self.views[member], self.lin[member]);
         for towards in [true, false] {
             for &s in &bricks.order {
                 let b = &bricks.slots[s];
@@ -417,7 +542,7 @@ impl HitTest<'_> {
                     continue;
                 }
                 let disp = v.norm() + lin * (b.radius + self.offset_radius) + self.slack;
-                if b.min_d > disp || (self.use_shift_tables && !self.brick_may_hit(bricks, b, &v, lin)) {
+                if b.min_d > disp || (self.use_shift_tables && !self.brick_may_hit(bricks, b, m, &v, lin)) {
                     continue;
                 }
                 for c in &b.cells {
@@ -429,7 +554,7 @@ impl HitTest<'_> {
                         if d > disp {
                             break;
                         }
-                        if self.lands_inside(&g, &b.pos[k]) && visit(d, idx) {
+                        if !skip(idx) && self.lands_inside(m, &b.pos[k]) && visit(d, idx) {
                             return Some((d, idx));
                         }
                     }
@@ -439,20 +564,26 @@ impl HitTest<'_> {
         None
     }
 
-    /// Every voxel that lands inside the tumor under member `a` (see [`HitTest::first_hit`]).
-    pub fn all_hits(&self, bricks: &Bricks, a: &[f64; 12], reach: f64, lin: f64) -> Vec<u32> {
+    /// Every voxel that lands inside the tumor under member `member` (see [`HitTest::first_hit`]).
+    pub fn all_hits(&self, bricks: &Bricks, member: usize, reach: f64) -> Vec<u32> {
+        self.hits_except(bricks, member, reach, |_| false)
+    }
+
+    /// Every voxel for which `skip` is false that lands inside the tumor under member
+    /// `member` (`skip` is asked first, so known voxels cost no test).
+    pub fn hits_except(&self, bricks: &Bricks, member: usize, reach: f64, skip: impl Fn(u32) -> bool) -> Vec<u32> {
         let mut out = Vec::new();
-        self.search(bricks, a, reach, lin, |_, idx| {
+        self.search(bricks, member, reach, skip, |_, idx| {
             out.push(idx);
             false
         });
         out
     }
 
-    /// The first voxel that lands inside the tumor under member `a`, if any, in the search
-    /// order of [`HitTest::search`]. `reach` bounds the member's displacement anywhere (+ slack); `lin` is
-    /// ‖L − I‖₂. [`Bricks::refresh`] must have run since the last change.
-    pub fn first_hit(&self, bricks: &Bricks, a: &[f64; 12], reach: f64, lin: f64) -> Option<(f64, u32)> {
-        self.search(bricks, a, reach, lin, |_, _| true)
+    /// The first voxel that lands inside the tumor under member `member`, if any, in the
+    /// search order of [`HitTest::search`]. `reach` bounds the member's displacement anywhere
+    /// (+ slack). [`Bricks::refresh`] must have run since the last change.
+    pub fn first_hit(&self, bricks: &Bricks, member: usize, reach: f64) -> Option<(f64, u32)> {
+        self.search(bricks, member, reach, |_| false, |_, _| true)
     }
 }

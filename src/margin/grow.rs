@@ -1,17 +1,18 @@
 //! Margin growth (paper II-E). Start with the analysed shell = the 26-connected ring around
-//! the tumor. Repeat: compute the overall risk r (II-C); stop when r ≤ α (or its Wilson upper
-//! bound ≤ α); otherwise move the top fraction f = f_max·(r − α)/(1 − α) (at least one
+//! the tumor. Repeat: compute the overall risk r (II-C); stop when its one-sided 95 % upper
+//! bound is ≤ α (default; or r itself ≤ α); otherwise move the top fraction f = f_max·(r − α)/(1 − α) (at least one
 //! voxel) of the shell, ranked by point risk (II-D; variable margin) or by Euclidean distance
 //! (uniform margin), into the margin and update the shell incrementally.
 
+use std::sync::atomic::{AtomicU32, Ordering};
 use std::time::Instant;
 
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::error::MarginError;
-use crate::margin::bricks::{displacement_bounds, linear_deviation_norms, Bricks, HitTest};
-use crate::margin::risk::{sample_offsets, wilson_upper, NearestRule, RiskModel};
+use crate::margin::bricks::{displacement_bounds, Bricks, HitTest};
+use crate::margin::risk::{upper_bound_95, Criterion, NearestRule, RiskModel};
 use crate::margin::{neighbours26, Roi};
 use crate::math::Point3;
 
@@ -40,10 +41,11 @@ pub struct GrowOptions {
     pub alpha: f64,
     /// f_max, the largest fraction of the shell moved in one iteration.
     pub f_max: f64,
-    /// Stop on the Wilson 95 % upper bound of the risk instead of its estimate.
+    /// Stop when the one-sided 95 % Clopper–Pearson upper bound of the risk is ≤ α (default),
+    /// instead of the estimate itself.
     pub stop_on_upper_bound: bool,
-    /// Test the 8 voxel corners instead of the centre.
-    pub corners: bool,
+    /// What counts as leaving tumor behind (default: the physical, surface criterion).
+    pub criterion: Criterion,
     /// Tumor point used for the Mahalanobis distance.
     pub nearest_rule: NearestRule,
     pub max_iterations: usize,
@@ -66,7 +68,7 @@ pub enum TransferBase {
 
 impl Default for GrowOptions {
     fn default() -> Self {
-        Self { alpha: 0.01, f_max: 0.8, stop_on_upper_bound: false, corners: false, nearest_rule: NearestRule::Mahalanobis, max_iterations: 5000, transfer_base: TransferBase::AtRisk }
+        Self { alpha: 0.01, f_max: 0.8, stop_on_upper_bound: true, criterion: Criterion::Surface, nearest_rule: NearestRule::Mahalanobis, max_iterations: 5000, transfer_base: TransferBase::AtRisk }
     }
 }
 
@@ -104,21 +106,15 @@ const TUMOR: u8 = 1;
 const MARGIN: u8 = 2;
 const SHELL: u8 = 3;
 
-fn reach_slack(roi: &Roi, corners: bool) -> f64 {
-    roi.spacing_mm * 3f64.sqrt() / 2.0 * if corners { 2.0 } else { 1.0 } + 1e-9
-}
-
 /// Overall risk of a shell (fast path), as the number of hitting members.
-pub fn overall_hits(roi: &Roi, model: &RiskModel, shell: &[u32], corners: bool) -> usize {
+pub fn overall_hits(roi: &Roi, model: &RiskModel, shell: &[u32], criterion: Criterion) -> usize {
     let (centre, _) = roi.bounding_ball();
     let bricks = bricks_of(roi, shell);
-    let offsets = sample_offsets(corners, roi.spacing_mm);
     let lookup = roi.tumor_lookup();
-    let test = hit_test(roi, corners, &offsets, &lookup);
-    let lin = linear_deviation_norms(&model.affines);
-    let bounds = displacement_bounds(&model.affines, &lin, &centre, bricks.enclosing_radius(&centre) + test.offset_radius);
+    let test = HitTest::new(&lookup, criterion, &model.affines);
+    let bounds = displacement_bounds(&model.affines, &test.lin, &centre, bricks.enclosing_radius(&centre) + test.offset_radius);
     let slack = test.slack;
-    (0..model.len()).into_par_iter().filter(|&i| test.first_hit(&bricks, &model.affines[i], bounds[i] + slack, lin[i]).is_some()).count()
+    (0..model.len()).into_par_iter().filter(|&i| test.first_hit(&bricks, i, bounds[i] + slack).is_some()).count()
 }
 
 /// Per-member displacement bounds over a ball around the ROI centre, recomputed (with 1 mm
@@ -145,10 +141,6 @@ fn bricks_of(roi: &Roi, voxels: &[u32]) -> Bricks {
     }
     b.refresh();
     b
-}
-
-fn hit_test<'a>(roi: &'a Roi, corners: bool, offsets: &'a [crate::math::Vector3], lookup: &'a crate::margin::risk::TumorLookup<'a>) -> HitTest<'a> {
-    HitTest::new(lookup, offsets, reach_slack(roi, corners))
 }
 
 /// Members used to estimate which shell voxels are at risk (see [`TransferBase::AtRisk`]).
@@ -232,33 +224,44 @@ pub fn grow(roi: &Roi, model: &RiskModel, method: Method, opts: &GrowOptions, pr
     }
     let start = Instant::now();
     let n = model.len();
-    let slack = reach_slack(roi, opts.corners);
-    let offsets = sample_offsets(opts.corners, roi.spacing_mm);
     let lookup = roi.tumor_lookup();
     let need_at_risk = opts.transfer_base == TransferBase::AtRisk;
-    let lin = linear_deviation_norms(&model.affines);
-    let test = hit_test(roi, opts.corners, &offsets, &lookup);
+    let test = HitTest::new(&lookup, opts.criterion, &model.affines);
+    let lin = &test.lin;
+    let slack = test.slack;
+    let grow_mm = roi.footprint_growth(opts.criterion);
     let key_of = |idx: u32| match method {
-        Method::Variable => roi.mahalanobis_d2(model, idx as usize, opts.nearest_rule),
+        Method::Variable => roi.mahalanobis_d2(model, idx as usize, opts.nearest_rule, grow_mm),
         Method::Uniform => roi.dist_mm[idx as usize],
     };
     // Ranking keys, and whether each voxel lands inside the tumor under one of the first
     // AT_RISK_SAMPLE members (a property of the voxel alone, computed once).
     // risk_stamp[v] == call: v lands inside under one of the sampled members (no clearing
     // between calls).
-    let mut risk_stamp: Vec<u32> = vec![0; roi.tumor.len()];
+    let risk_stamp: Vec<AtomicU32> = (0..roi.tumor.len()).map(|_| AtomicU32::new(0)).collect();
     let mut call = 0u32;
-    let mut entries_of = |voxels: &[u32], bricks: &Bricks, bounds: &[f64]| -> Vec<Entry> {
+    // Seconds spent on the at-risk sample, the ranking keys, the members' scans, the shell's
+    // upkeep (logged at debug level).
+    let mut spent = [0.0f64; 4];
+    let mut entries_of = |voxels: &[u32], bricks: &Bricks, bounds: &[f64], spent: &mut [f64; 4]| -> Vec<Entry> {
         call += 1;
+        let t = Instant::now();
         if need_at_risk {
-            let hits: Vec<Vec<u32>> = (0..n.min(AT_RISK_SAMPLE)).into_par_iter().map(|i| test.all_hits(bricks, &model.affines[i], bounds[i] + slack, lin[i])).collect();
-            for v in hits.iter().flatten() {
-                risk_stamp[*v as usize] = call;
-            }
+            // A voxel another member already put at risk needs no test (the set is the same
+            // whatever the order).
+            let known = |v: u32| risk_stamp[v as usize].load(Ordering::Relaxed) == call;
+            (0..n.min(AT_RISK_SAMPLE)).into_par_iter().for_each(|i| {
+                for v in test.hits_except(bricks, i, bounds[i] + slack, known) {
+                    risk_stamp[v as usize].store(call, Ordering::Relaxed);
+                }
+            });
         }
+        spent[0] += t.elapsed().as_secs_f64();
+        let t = Instant::now();
         let stamp = &risk_stamp;
-        let mut e: Vec<Entry> = voxels.par_iter().map(|&idx| Entry { key: key_of(idx), idx, at_risk: stamp[idx as usize] == call }).collect();
+        let mut e: Vec<Entry> = voxels.par_iter().map(|&idx| Entry { key: key_of(idx), idx, at_risk: stamp[idx as usize].load(Ordering::Relaxed) == call }).collect();
         sort_entries(&mut e);
+        spent[1] += t.elapsed().as_secs_f64();
         e
     };
 
@@ -269,11 +272,11 @@ pub fn grow(roi: &Roi, model: &RiskModel, method: Method, opts: &GrowOptions, pr
     }
     let mut reach = Reach { centre: roi.bounding_ball().0, radius: -1.0, bounds: Vec::new() };
     let mut shell_bricks = bricks_of(roi, &shell0);
-    reach.cover(model, &lin, shell_bricks.enclosing_radius(&reach.centre) + test.offset_radius);
+    reach.cover(model, lin, shell_bricks.enclosing_radius(&reach.centre) + test.offset_radius);
     // The voxels added since the last scan, in bricks; `None` in the first iteration, where
     // they are the whole shell (`shell_bricks`, not built twice).
     let mut fresh_bricks: Option<Bricks> = None;
-    let mut shell: Vec<Entry> = entries_of(&shell0, &shell_bricks, &reach.bounds);
+    let mut shell: Vec<Entry> = entries_of(&shell0, &shell_bricks, &reach.bounds, &mut spent);
     let mut member_hit: Vec<Option<u32>> = vec![None; n];
     // hit_stamp[v] == iteration + 1: some member's recorded hit is v in this iteration.
     let mut hit_stamp: Vec<u32> = vec![0; state.len()];
@@ -284,36 +287,44 @@ pub fn grow(roi: &Roi, model: &RiskModel, method: Method, opts: &GrowOptions, pr
     loop {
         // II-C: overall risk, incrementally.
         let bounds = &reach.bounds;
-        let scan = |i: usize, bricks: &Bricks| test.first_hit(bricks, &model.affines[i], bounds[i] + slack, lin[i]).map(|h| h.1);
+        let scan = |i: usize, bricks: &Bricks| test.first_hit(bricks, i, bounds[i] + slack).map(|h| h.1);
         // A member whose reach falls short of every new voxel cannot hit one (the search
         // would stop at its first brick; skipping it here saves the call).
         let new_bricks = fresh_bricks.as_ref().unwrap_or(&shell_bricks);
         let fresh_min = new_bricks.min_d();
+        let t = Instant::now();
         member_hit.par_iter_mut().enumerate().for_each(|(i, h)| match *h {
             Some(v) if state[v as usize] == SHELL => {}
             Some(_) => *h = scan(i, &shell_bricks),
             None if bounds[i] + slack < fresh_min => {}
             None => *h = scan(i, new_bricks),
         });
+        spent[2] += t.elapsed().as_secs_f64();
         let hits = member_hit.iter().filter(|h| h.is_some()).count();
         let risk = hits as f64 / n as f64;
-        let upper = wilson_upper(hits, n);
+        let upper = upper_bound_95(hits, n);
         let mut row = IterationLog { iteration, shell_voxels: shell.len(), margin_voxels, risk, risk_upper: upper, moved: 0 };
         if let Some(p) = progress {
             p(risk);
         }
         let done = if opts.stop_on_upper_bound { upper <= opts.alpha } else { risk <= opts.alpha };
         if done {
+            tracing::debug!("{method} growth: at-risk sample {:.3} s, keys {:.3} s, scans {:.3} s, upkeep {:.3} s over {iteration} iterations", spent[0], spent[1], spent[2], spent[3]);
             log.push(row);
             let margin: Vec<u8> = state.iter().map(|&s| (s == MARGIN) as u8).collect();
             let idx: Vec<u32> = shell.iter().map(|e| e.idx).collect();
-            let shell_mahalanobis = idx.par_iter().map(|&i| roi.mahalanobis_d2(model, i as usize, opts.nearest_rule).sqrt()).collect();
+            // The variable margin's keys are these distances already.
+            let shell_mahalanobis = match method {
+                Method::Variable => shell.iter().map(|e| e.key.sqrt()).collect(),
+                Method::Uniform => idx.par_iter().map(|&i| roi.mahalanobis_d2(model, i as usize, opts.nearest_rule, grow_mm).sqrt()).collect(),
+            };
             return Ok(GrowResult { method, margin, shell: idx, log, hits, n_members: n, risk, risk_upper: upper, shell_mahalanobis, seconds: start.elapsed().as_secs_f64() });
         }
         if iteration >= opts.max_iterations {
             return Err(MarginError::NoConvergence { iterations: iteration, risk, alpha: opts.alpha });
         }
         // II-E: move the riskiest voxels (II-D ranking).
+        let t = Instant::now();
         let stamp = iteration as u32 + 1;
         for &v in member_hit.iter().flatten() {
             hit_stamp[v as usize] = stamp;
@@ -360,9 +371,10 @@ pub fn grow(roi: &Roi, model: &RiskModel, method: Method, opts: &GrowOptions, pr
             shell_bricks.insert(roi.geometry.unlinear(u as usize), u, roi.geometry.world_of(u as usize), roi.dist_mm[u as usize]);
         }
         shell_bricks.refresh();
-        reach.cover(model, &lin, shell_bricks.enclosing_radius(&reach.centre) + test.offset_radius);
+        reach.cover(model, lin, shell_bricks.enclosing_radius(&reach.centre) + test.offset_radius);
         let added_bricks = bricks_of(roi, &fresh);
-        let added = entries_of(&fresh, &added_bricks, &reach.bounds);
+        spent[3] += t.elapsed().as_secs_f64();
+        let added = entries_of(&fresh, &added_bricks, &reach.bounds, &mut spent);
         fresh_bricks = Some(added_bricks);
         shell = merge_sorted(std::mem::take(&mut shell), added);
         row.moved = m;
@@ -397,16 +409,16 @@ fn merge_sorted(a: Vec<Entry>, b: Vec<Entry>) -> Vec<Entry> {
 }
 
 /// Overall risk of an existing margin (tumor ∪ margin on the ROI grid) under `model`.
-pub fn risk_of_margin(roi: &Roi, model: &RiskModel, margin: &[u8], corners: bool) -> Result<(usize, usize), MarginError> {
+pub fn risk_of_margin(roi: &Roi, model: &RiskModel, margin: &[u8], criterion: Criterion) -> Result<(usize, usize), MarginError> {
     let solid: Vec<u8> = roi.tumor.iter().zip(margin).map(|(&t, &m)| (t != 0 || m != 0) as u8).collect();
     let shell = shell_of(roi, &solid)?;
-    Ok((overall_hits(roi, model, &shell, corners), model.len()))
+    Ok((overall_hits(roi, model, &shell, criterion), model.len()))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::margin::risk::{count_hits_brute_force, TumorLookup};
+    use crate::margin::risk::{count_hits_brute_force, voxel_hits_brute_force, TumorLookup};
     use crate::math::{Iso3, Vector3};
     use crate::registration::ensemble::affine12;
     use crate::volume::Geometry;
@@ -482,7 +494,7 @@ mod tests {
         // The incremental risk equals the brute-force risk of the final shell.
         for r in [&var, &uni] {
             let pts: Vec<Point3> = r.shell.iter().map(|&i| roi.geometry.world_of(i as usize)).collect();
-            let brute = count_hits_brute_force(&model, &pts, &sample_offsets(false, roi.spacing_mm), &roi.tumor_lookup());
+            let brute = count_hits_brute_force(&model, &pts, Criterion::Surface, &roi.tumor_lookup());
             assert_eq!(r.hits, brute, "{}", r.method);
             let again = shell_of(&roi, &roi.tumor.iter().zip(&r.margin).map(|(&t, &m)| t | m).collect::<Vec<_>>()).unwrap();
             let mut a = again.clone();
@@ -543,46 +555,39 @@ mod tests {
             .collect();
         let model = RiskModel::new(aff, 0.01);
         let lookup: TumorLookup = roi.tumor_lookup();
-        let lin = linear_deviation_norms(&model.affines);
         for grow_by in [0.0, 0.8, 1.6, 2.4] {
             let solid: Vec<u8> = roi.dist_mm.iter().map(|&d| (d <= grow_by) as u8).collect();
             let shell = shell_of(&roi, &solid).unwrap();
             let pts: Vec<Point3> = shell.iter().map(|&i| roi.geometry.world_of(i as usize)).collect();
-            for corners in [false, true] {
-                let offsets = sample_offsets(corners, roi.spacing_mm);
-                let fast = overall_hits(&roi, &model, &shell, corners);
-                let brute = count_hits_brute_force(&model, &pts, &offsets, &lookup);
-                assert_eq!(fast, brute, "grow_by {grow_by}, corners {corners}");
+            for criterion in [Criterion::Surface, Criterion::Centre] {
+                let fast = overall_hits(&roi, &model, &shell, criterion);
+                let brute = count_hits_brute_force(&model, &pts, criterion, &lookup);
+                assert_eq!(fast, brute, "grow_by {grow_by}, {criterion}");
                 if grow_by == 0.0 {
                     assert!(brute > 100, "{brute}");
                 }
                 // Per member: the bricked search finds exactly the voxels that land inside.
                 let bricks = bricks_of(&roi, &shell);
-                let test = hit_test(&roi, corners, &offsets, &lookup);
+                let test = HitTest::new(&lookup, criterion, &model.affines);
                 let (c, _) = roi.bounding_ball();
-                let bounds = displacement_bounds(&model.affines, &lin, &c, bricks.enclosing_radius(&c) + test.offset_radius);
+                let bounds = displacement_bounds(&model.affines, &test.lin, &c, bricks.enclosing_radius(&c) + test.offset_radius);
                 for (i, a) in model.affines.iter().enumerate().step_by(7) {
-                    let mut got = test.all_hits(&bricks, a, bounds[i] + test.slack, lin[i]);
+                    let mut got = test.all_hits(&bricks, i, bounds[i] + test.slack);
                     got.sort_unstable();
-                    let want: Vec<u32> = shell
-                        .iter()
-                        .zip(&pts)
-                        .filter(|(_, x)| offsets.iter().any(|o| lookup.contains(&crate::margin::risk::apply(a, &(*x + o)))))
-                        .map(|(&v, _)| v)
-                        .collect();
-                    assert_eq!(got, want, "member {i}, grow_by {grow_by}, corners {corners}");
-                    let first = test.first_hit(&bricks, a, bounds[i] + test.slack, lin[i]);
+                    let want: Vec<u32> = shell.iter().zip(&pts).filter(|(_, x)| voxel_hits_brute_force(a, x, criterion, &lookup)).map(|(&v, _)| v).collect();
+                    assert_eq!(got, want, "member {i}, grow_by {grow_by}, {criterion}");
+                    let first = test.first_hit(&bricks, i, bounds[i] + test.slack);
                     assert_eq!(first.is_some(), !want.is_empty());
                     assert!(first.is_none_or(|(_, v)| want.contains(&v)));
                 }
                 // The shift tables only skip bricks that cannot hit: every member's first hit
                 // (what the growth records) and hit list equal the voxel-by-voxel search's.
-                let mut plain = hit_test(&roi, corners, &offsets, &lookup);
+                let mut plain = HitTest::new(&lookup, criterion, &model.affines);
                 plain.use_shift_tables = false;
-                for (i, a) in model.affines.iter().enumerate() {
-                    let reach = bounds[i] + test.slack;
-                    assert_eq!(test.first_hit(&bricks, a, reach, lin[i]), plain.first_hit(&bricks, a, reach, lin[i]), "member {i}, grow_by {grow_by}, corners {corners}");
-                    assert_eq!(test.all_hits(&bricks, a, reach, lin[i]), plain.all_hits(&bricks, a, reach, lin[i]), "member {i}");
+                for (i, b) in bounds.iter().enumerate() {
+                    let reach = b + test.slack;
+                    assert_eq!(test.first_hit(&bricks, i, reach), plain.first_hit(&bricks, i, reach), "member {i}, grow_by {grow_by}, {criterion}");
+                    assert_eq!(test.all_hits(&bricks, i, reach), plain.all_hits(&bricks, i, reach), "member {i}");
                 }
                 let [misses, hits] = bricks.tabulated_shifts();
                 assert!(misses > 0 && hits > 0, "the tables were consulted and decided both ways: {misses} misses, {hits} hits");
@@ -606,7 +611,7 @@ mod tests {
         for method in [Method::Variable, Method::Uniform] {
             let r = grow(&roi, &model, method, &GrowOptions { alpha: 0.02, ..Default::default() }, None).unwrap();
             let pts: Vec<Point3> = r.shell.iter().map(|&i| roi.geometry.world_of(i as usize)).collect();
-            let brute = count_hits_brute_force(&model, &pts, &sample_offsets(false, roi.spacing_mm), &roi.tumor_lookup());
+            let brute = count_hits_brute_force(&model, &pts, Criterion::Surface, &roi.tumor_lookup());
             assert_eq!(r.hits, brute, "{method}");
             assert!(r.risk <= 0.02 && r.log.len() > 2, "{method}: {} iterations", r.log.len());
         }

@@ -6,6 +6,9 @@ pub mod edt;
 pub mod grow;
 pub mod risk;
 
+#[cfg(test)]
+mod physical_tests;
+
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 
 use crate::error::{MarginError, VolumeError};
@@ -13,7 +16,7 @@ use crate::math::{Matrix3, Point3, Vector3};
 use crate::volume::resample::{grid_covering, resample_nearest, world_bbox};
 use crate::volume::{Geometry, Mask};
 pub use grow::{grow, GrowOptions, GrowResult, IterationLog, Method};
-pub use risk::{NearestRule, RiskModel};
+pub use risk::{Criterion, NearestRule, RiskModel};
 
 /// The 26-neighbourhood offsets.
 pub fn neighbours26() -> [[i64; 3]; 26] {
@@ -130,37 +133,57 @@ impl Roi {
         (0..3).any(|a| c[a] == 0 || c[a] + 1 == self.geometry.dims[a])
     }
 
-    /// Squared Mahalanobis distance of voxel `idx`'s mean true position to the tumor.
-    pub fn mahalanobis_d2(&self, model: &RiskModel, idx: usize, rule: NearestRule) -> f64 {
+    /// Squared Mahalanobis distance of voxel `idx`'s mean true position to the tumor, grown
+    /// by `grow_mm` ([`Roi::footprint_growth`]).
+    pub fn mahalanobis_d2(&self, model: &RiskModel, idx: usize, rule: NearestRule, grow_mm: f64) -> f64 {
         let x = self.geometry.world_of(idx);
         let nearest = self.geometry.world_of(self.nearest_tumor[idx] as usize);
-        self.mahalanobis_d2_at(model, &x, &nearest, rule)
+        self.mahalanobis_d2_at(model, &x, &nearest, rule, grow_mm)
     }
 
-    /// Squared Mahalanobis distance of an arbitrary displayed point to the tumor.
+    /// Squared Mahalanobis distance of an arbitrary displayed point to the tumor's voxel
+    /// cubes (the tumor grown by h/2 from its voxel centres).
     pub fn mahalanobis_d2_point(&self, model: &RiskModel, x: &Point3, rule: NearestRule) -> f64 {
         let nn = self.boundary_tree.nearest_one::<SquaredEuclidean>(&[x.x, x.y, x.z]);
         let nearest = self.boundary_points[nn.item as usize];
-        self.mahalanobis_d2_at(model, x, &nearest, rule)
+        self.mahalanobis_d2_at(model, x, &nearest, rule, self.spacing_mm / 2.0)
     }
 
-    fn mahalanobis_d2_at(&self, model: &RiskModel, x: &Point3, euclidean_nearest: &Point3, rule: NearestRule) -> f64 {
+    /// How far (L∞, mm) the tumor's voxel centres grow into the region where a shell voxel's
+    /// centre must truly land for the voxel to leave tumor behind: a voxel's cube meets a
+    /// tumor voxel's cube when their centres are within h per axis (surface criterion); the
+    /// centre criterion asks for the centre itself inside a tumor voxel, ranked (as before) by
+    /// the distance to tumor voxel centres.
+    pub fn footprint_growth(&self, criterion: Criterion) -> f64 {
+        match criterion {
+            Criterion::Surface => self.spacing_mm,
+            Criterion::Centre => 0.0,
+        }
+    }
+
+    fn mahalanobis_d2_at(&self, model: &RiskModel, x: &Point3, euclidean_nearest: &Point3, rule: NearestRule, grow_mm: f64) -> f64 {
         let (mu, s, inv) = model.precision_at(x);
-        let d2_to = |t: &Point3| {
-            let d = mu - t;
-            (d.transpose() * inv * d)[(0, 0)]
-        };
+        let d2_to = |t: &Point3| box_mahalanobis_d2(&mu, &inv, t, grow_mm);
         match rule {
             NearestRule::Euclidean => d2_to(euclidean_nearest),
             NearestRule::Mahalanobis => {
                 let q = [mu.x, mu.y, mu.z];
                 let nn = self.boundary_tree.nearest_one::<SquaredEuclidean>(&q);
                 let upper = d2_to(&self.boundary_points[nn.item as usize]);
-                // d² ≥ |mu − t|² / λmax(Σ): only points within √(upper·λmax) can beat `upper`.
+                // d² ≥ dist(mu, box)² / λmax(Σ) ≥ (|mu − t| − g√3)² / λmax: only centres
+                // within √(upper·λmax) + g√3 can beat `upper`.
                 let lmax = max_eigenvalue(&s);
-                let r2 = upper * lmax * (1.0 + 1e-9);
+                let r = (upper * lmax).sqrt() * (1.0 + 1e-9) + grow_mm * 3f64.sqrt() + 1e-12;
                 let mut best = upper;
-                for c in self.boundary_tree.within_unsorted::<SquaredEuclidean>(&q, r2) {
+                let mut cands = self.boundary_tree.within_unsorted::<SquaredEuclidean>(&q, r * r);
+                cands.sort_unstable_by(|a, b| a.distance.total_cmp(&b.distance).then(a.item.cmp(&b.item)));
+                let slack = grow_mm * 3f64.sqrt();
+                for c in cands {
+                    // Nearest first: once the bound reaches the best, no farther centre wins.
+                    let gap = (c.distance.sqrt() - slack).max(0.0);
+                    if gap * gap >= best * lmax * (1.0 + 1e-9) {
+                        break;
+                    }
                     best = best.min(d2_to(&self.boundary_points[c.item as usize]));
                 }
                 best
@@ -172,6 +195,42 @@ impl Roi {
     pub fn distance_to_tumor(&self, p: &Point3) -> f64 {
         self.boundary_tree.nearest_one::<SquaredEuclidean>(&[p.x, p.y, p.z]).distance.sqrt()
     }
+}
+
+/// min over y with |y − t|∞ ≤ g of (μ − y)ᵀ P (μ − y): the squared Mahalanobis distance from μ
+/// to the box of half-size g around t (P positive definite). Cyclic coordinate descent from
+/// the Euclidean clamp (each step minimises exactly along one axis within the box; the
+/// problem is strictly convex, so it descends to the minimum; at most 8 sweeps, fewer once a
+/// sweep moves no coordinate by 10⁻⁹ mm).
+pub fn box_mahalanobis_d2(mu: &Point3, p: &Matrix3, t: &Point3, g: f64) -> f64 {
+    let quad = |y: &Point3| {
+        let d = mu - y;
+        (d.transpose() * p * d)[(0, 0)]
+    };
+    if g <= 0.0 {
+        return quad(t);
+    }
+    let (lo, hi) = (t.coords.add_scalar(-g), t.coords.add_scalar(g));
+    let mut y = mu.coords.sup(&lo).inf(&hi);
+    if y == mu.coords {
+        return 0.0;
+    }
+    for _ in 0..8 {
+        let mut change = 0.0f64;
+        for k in 0..3 {
+            if !(p[(k, k)] > 0.0) {
+                continue;
+            }
+            let off: f64 = (0..3).filter(|&j| j != k).map(|j| p[(k, j)] * (y[j] - mu[j])).sum();
+            let new = (mu[k] - off / p[(k, k)]).clamp(lo[k], hi[k]);
+            change = change.max((new - y[k]).abs());
+            y[k] = new;
+        }
+        if change < 1e-9 {
+            break;
+        }
+    }
+    quad(&Point3::from(y))
 }
 
 fn max_eigenvalue(s: &Matrix3) -> f64 {

@@ -195,31 +195,126 @@ impl TumorLookup<'_> {
     }
 }
 
-/// Sample offsets of a voxel: its centre, or its 8 corners (the paper's Fig. 2 samples the
-/// voxel surface).
-pub fn sample_offsets(corners: bool, spacing_mm: f64) -> Vec<Vector3> {
-    if !corners {
-        return vec![Vector3::zeros()];
-    }
-    let h = spacing_mm / 2.0;
-    let mut v = Vec::with_capacity(8);
-    for &x in &[-h, h] {
-        for &y in &[-h, h] {
-            for &z in &[-h, h] {
-                v.push(Vector3::new(x, y, z));
-            }
-        }
-    }
-    v
+/// How the overall risk (II-C) decides that a member leaves tumor behind.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum Criterion {
+    /// The physical criterion (default): tumor tissue is left behind when some point of the
+    /// true tumor lies outside the interior of the resected region (tumor ∪ margin, the voxel
+    /// cubes as displayed), i.e. when the closed cube of some analysed-shell voxel, moved by
+    /// the member, meets the closed cube of a tumor voxel. Touching counts: the cut surface
+    /// must not reach the tumor. Decided exactly for any affine member (a separating-axis
+    /// test of the moved cube, a parallelepiped, against each candidate tumor voxel).
+    #[default]
+    Surface,
+    /// The voxel centre lands in a tumor voxel (the discretisation most implementations use).
+    /// Half a voxel optimistic: a shell voxel that shares a face, an edge or a corner with the
+    /// tumor is "safe" at the identity. Kept only for comparison.
+    Centre,
 }
 
-/// Reference path: every shell point under every member, no bounds.
-pub fn count_hits_brute_force(model: &RiskModel, shell: &[Point3], offsets: &[Vector3], tumor: &TumorLookup) -> usize {
-    model
-        .affines
-        .iter()
-        .filter(|a| shell.iter().any(|x| offsets.iter().any(|o| tumor.contains(&apply(a, &(x + o))))))
-        .count()
+impl std::fmt::Display for Criterion {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Criterion::Surface => "surface",
+            Criterion::Centre => "centre",
+        })
+    }
+}
+
+/// One-sided 95 % Clopper–Pearson upper bound of a binomial proportion, `k` of `n`: the
+/// largest p under which seeing at most `k` has probability ≥ 5 %, the 0.95 quantile of
+/// Beta(k + 1, n − k). Exact (never below the nominal coverage), unlike the Wilson bound.
+///
+/// ```
+/// use safemargin::margin::risk::upper_bound_95;
+/// // 0 of n: 1 − 0.05^(1/n).
+/// assert!((upper_bound_95(0, 1000) - (1.0 - 0.05f64.powf(1.0 / 1000.0))).abs() < 1e-12);
+/// // 200 of 25 000 (0.8 %): the bound is 0.906 %.
+/// let u = upper_bound_95(200, 25_000);
+/// assert!(u > 0.0090 && u < 0.0092, "{u}");
+/// ```
+pub fn upper_bound_95(k: usize, n: usize) -> f64 {
+    if n == 0 || k >= n {
+        return 1.0;
+    }
+    if k == 0 {
+        return 1.0 - 0.05f64.powf(1.0 / n as f64);
+    }
+    match statrs::distribution::Beta::new(k as f64 + 1.0, (n - k) as f64) {
+        Ok(b) => b.inverse_cdf(0.95),
+        Err(_) => 1.0,
+    }
+}
+
+/// Does the closed unit cube centred at `d` (index units), moved by the linear map `l`
+/// (its edges are the columns of `l`), meet the closed unit cube centred at the origin?
+/// The plain separating-axis theorem over all 15 axes (3 world axes, 3 face normals of the
+/// parallelepiped, 9 edge cross products), touching counted as meeting. This is the
+/// reference for the engine's precomputed form ([`crate::margin::bricks`]).
+pub fn moved_cube_meets_cube(l: &Matrix3, d: &Vector3) -> bool {
+    let cols = [l.column(0).into_owned(), l.column(1).into_owned(), l.column(2).into_owned()];
+    let world = [Vector3::x(), Vector3::y(), Vector3::z()];
+    let mut axes: Vec<Vector3> = world.to_vec();
+    axes.push(cols[1].cross(&cols[2]));
+    axes.push(cols[2].cross(&cols[0]));
+    axes.push(cols[0].cross(&cols[1]));
+    for e in &world {
+        for c in &cols {
+            axes.push(e.cross(c));
+        }
+    }
+    axes.iter().all(|n| {
+        let len = n.norm();
+        if len < 1e-12 {
+            return true;
+        }
+        let n = n / len;
+        let r_moved = 0.5 * cols.iter().map(|c| n.dot(c).abs()).sum::<f64>();
+        let r_fixed = 0.5 * (n.x.abs() + n.y.abs() + n.z.abs());
+        n.dot(d).abs() <= r_moved + r_fixed + 1e-9
+    })
+}
+
+/// The linear part of member `a` (3×4 row-major affine).
+pub fn linear_part(a: &[f64; 12]) -> Matrix3 {
+    Matrix3::new(a[0], a[1], a[2], a[4], a[5], a[6], a[8], a[9], a[10])
+}
+
+/// Does the shell voxel displayed at `x` leave tumor behind under member `a`, by `criterion`?
+/// Reference path: every tumor voxel within reach tested one by one.
+pub fn voxel_hits_brute_force(a: &[f64; 12], x: &Point3, criterion: Criterion, tumor: &TumorLookup) -> bool {
+    match criterion {
+        Criterion::Centre => tumor.contains(&apply(a, x)),
+        Criterion::Surface => {
+            let h = tumor.spacing_mm;
+            let y = apply(a, x);
+            let f = (y - tumor.origin) / h;
+            let l = linear_part(a);
+            // Every tumor voxel whose cube can meet the moved cube's bounding box (and one more).
+            let r = |row: usize| 0.5 * (l[(row, 0)].abs() + l[(row, 1)].abs() + l[(row, 2)].abs()) + 1.5;
+            let span = |row: usize| (f[row] - r(row)).floor() as i64..=(f[row] + r(row)).ceil() as i64;
+            for k in span(2) {
+                for j in span(1) {
+                    for i in span(0) {
+                        if i < 0 || j < 0 || k < 0 || i as usize >= tumor.dims[0] || j as usize >= tumor.dims[1] || k as usize >= tumor.dims[2] {
+                            continue;
+                        }
+                        let v = i as usize + tumor.dims[0] * (j as usize + tumor.dims[1] * k as usize);
+                        if tumor.tumor[v] != 0 && moved_cube_meets_cube(&l, &(f - Vector3::new(i as f64, j as f64, k as f64))) {
+                            return true;
+                        }
+                    }
+                }
+            }
+            false
+        }
+    }
+}
+
+/// Reference path: every shell voxel under every member, no bounds.
+pub fn count_hits_brute_force(model: &RiskModel, shell: &[Point3], criterion: Criterion, tumor: &TumorLookup) -> usize {
+    model.affines.iter().filter(|a| shell.iter().any(|x| voxel_hits_brute_force(a, x, criterion, tumor))).count()
 }
 
 #[cfg(test)]

@@ -160,6 +160,132 @@ impl TriMesh {
     }
 }
 
+/// What [`enclose`] did.
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize)]
+pub struct Enclosure {
+    /// Vertices moved outward.
+    pub vertices_moved: usize,
+    /// The largest outward move of a vertex (mm).
+    pub max_move_mm: f64,
+    /// Rounds of moves until no triangle met the region's interior.
+    pub rounds: usize,
+    /// Whether it got there (false only if `MAX_ROUNDS` were not enough).
+    pub encloses: bool,
+}
+
+/// Rounds [`enclose`] tries before it gives up.
+pub const ENCLOSE_MAX_ROUNDS: usize = 200;
+
+/// Triangle `t` (in the mask's index space) meets the interior of a voxel cube of `mask`
+/// (the cube shrunk by 10⁻⁶ voxel, so touching does not count).
+fn triangle_meets_mask(tri: &[Point3; 3], mask: &Mask) -> bool {
+    use parry3d_f64::bounding_volume::Aabb;
+    use parry3d_f64::query::details::intersection_test_aabb_triangle;
+    use parry3d_f64::shape::Triangle;
+    let d = mask.geometry.dims;
+    let lo = tri[0].coords.inf(&tri[1].coords).inf(&tri[2].coords);
+    let hi = tri[0].coords.sup(&tri[1].coords).sup(&tri[2].coords);
+    let range = |a: usize| {
+        let l = (lo[a] - 0.5).ceil().max(0.0);
+        let h = (hi[a] + 0.5).floor().min(d[a] as f64 - 1.0);
+        (l as i64)..=(h as i64)
+    };
+    let triangle = Triangle::new(tri[0], tri[1], tri[2]);
+    let shrink = 0.5 - 1e-6;
+    for k in range(2) {
+        for j in range(1) {
+            for i in range(0) {
+                if mask.data[mask.geometry.linear(i as usize, j as usize, k as usize)] == 0 {
+                    continue;
+                }
+                let c = Vector3::new(i as f64, j as f64, k as f64);
+                let cube = Aabb::new(Point3::from(c.add_scalar(-shrink)), Point3::from(c.add_scalar(shrink)));
+                if intersection_test_aabb_triangle(&cube, &triangle) {
+                    return true;
+                }
+            }
+        }
+    }
+    false
+}
+
+/// Make a closed surface around `mask` enclose its voxel region, so that nothing displayed
+/// lies inside what was scored: every triangle that meets the interior of a voxel cube of
+/// the mask (an exact separating-axis test, touching allowed) has its vertices moved outward
+/// along their normals by `step_mm`, until no triangle does. A surface extracted from the
+/// mask and smoothed cuts its convex edges and corners by up to a few tenths of a voxel; only
+/// those places move.
+pub fn enclose(mesh: &mut TriMesh, mask: &Mask, step_mm: f64) -> Enclosure {
+    let g = &mask.geometry;
+    let to_index = |p: &Point3| Point3::from(g.index_of(p));
+    let mut out = Enclosure::default();
+    let mut moved = vec![0.0f64; mesh.vertices.len()];
+    // Triangles to test: all at first, then those around moved vertices.
+    let mut by_vertex: Vec<Vec<u32>> = vec![Vec::new(); mesh.vertices.len()];
+    for (t, tri) in mesh.triangles.iter().enumerate() {
+        for &v in tri {
+            by_vertex[v as usize].push(t as u32);
+        }
+    }
+    use rayon::prelude::*;
+    // First every vertex inside a voxel cube of the mask walks out along its normal (a point
+    // test per step); then the triangles that still cut the region are mended round by round.
+    let normals = mesh.vertex_normals();
+    let inside = |p: &Point3| {
+        let f = g.index_of(p);
+        let v = [0, 1, 2].map(|a| (f[a] + 0.5).floor());
+        (0..3).all(|a| v[a] >= 0.0 && v[a] < g.dims[a] as f64) && mask.data[g.linear(v[0] as usize, v[1] as usize, v[2] as usize)] != 0
+    };
+    let walked: Vec<f64> = mesh
+        .vertices
+        .par_iter()
+        .zip(&normals)
+        .map(|(p, n)| {
+            let mut d = 0.0;
+            while inside(&(p + n * d)) && d < 50.0 * step_mm {
+                d += step_mm;
+            }
+            d
+        })
+        .collect();
+    for ((p, n), (d, m)) in mesh.vertices.iter_mut().zip(&normals).zip(walked.iter().zip(moved.iter_mut())) {
+        *p += n * *d;
+        *m += *d;
+    }
+    let mut todo: Vec<u32> = (0..mesh.triangles.len() as u32).collect();
+    while !todo.is_empty() && out.rounds < ENCLOSE_MAX_ROUNDS {
+        let bad: Vec<u32> = todo
+            .par_iter()
+            .copied()
+            .filter(|&t| {
+                let [a, b, c] = mesh.triangle(t as usize);
+                triangle_meets_mask(&[to_index(&a), to_index(&b), to_index(&c)], mask)
+            })
+            .collect();
+        if bad.is_empty() {
+            todo.clear();
+            break;
+        }
+        out.rounds += 1;
+        let normals = mesh.vertex_normals();
+        let mut verts: Vec<u32> = bad.iter().flat_map(|&t| mesh.triangles[t as usize]).collect();
+        verts.sort_unstable();
+        verts.dedup();
+        for &v in &verts {
+            mesh.vertices[v as usize] += normals[v as usize] * step_mm;
+            moved[v as usize] += step_mm;
+        }
+        let mut next: Vec<u32> = verts.iter().flat_map(|&v| by_vertex[v as usize].iter().copied()).collect();
+        next.sort_unstable();
+        next.dedup();
+        todo = next;
+    }
+    out.encloses = todo.is_empty();
+    out.vertices_moved = moved.iter().filter(|&&m| m > 0.0).count();
+    out.max_move_mm = moved.iter().copied().fold(0.0, f64::max);
+    out
+}
+
 /// Extract the boundary surface of a mask in world mm: the mask is padded, lightly blurred
 /// (a [1 2 1]/4 kernel per axis, giving sub-voxel vertex positions), meshed with surface nets
 /// at the 0.5 level, oriented outward, then Taubin-smoothed `smoothing` times.

@@ -41,7 +41,7 @@ pub struct EnsembleOptions {
 impl Default for EnsembleOptions {
     fn default() -> Self {
         Self {
-            n_registrations: 2000,
+            n_registrations: 25_000,
             noise_sd_mm: 1.0,
             bootstrap: false,
             perturb_rotation_deg: [5.0; 3],

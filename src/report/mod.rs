@@ -15,7 +15,7 @@ use crate::margin::grow::{GrowResult, Method};
 use crate::margin::risk::point_risk;
 use crate::margin::Roi;
 use crate::math::Point3;
-use crate::mesh::{extract_surface, io as mesh_io, TriMesh};
+use crate::mesh::{enclose, extract_surface, io as mesh_io, Enclosure, TriMesh};
 use crate::pipeline::{Case, CaseSource, PlanResult, RegistrationSummary, Timings};
 use crate::registration::target::{MeshTarget, Target};
 use crate::volume::resample::{grid_covering, resample_nearest, world_bbox};
@@ -48,24 +48,37 @@ pub struct MarginSurface {
     pub mesh: TriMesh,
     pub thickness_mm: Vec<f64>,
     pub point_risk: Vec<f64>,
+    /// How the extracted surface was moved to enclose the scored region.
+    pub enclosure: Enclosure,
 }
 
 fn solid_mask(roi: &Roi, margin: &[u8]) -> Mask {
     Mask { geometry: roi.geometry.clone(), data: roi.tumor.iter().zip(margin).map(|(&t, &m)| t | m).collect() }
 }
 
-/// Tumor surface on the working grid.
-pub fn tumor_surface(roi: &Roi) -> TriMesh {
-    extract_surface(&Mask { geometry: roi.geometry.clone(), data: roi.tumor.clone() }, 5)
+/// The displayed surface of a voxel region: extracted (surface nets, 5 Taubin rounds), then
+/// moved outward where it cut into the region ([`enclose`]), so that it encloses every voxel
+/// the risk was scored on.
+pub fn displayed_surface(region: &Mask) -> (TriMesh, Enclosure) {
+    let mut mesh = extract_surface(region, 5);
+    let step = region.geometry.spacing_mm()[0] / 40.0;
+    let e = enclose(&mut mesh, region, step);
+    tracing::debug!("displayed surface: {} vertices, {} moved outward by up to {:.3} mm in {} rounds; {:.1} mm³ of voxels, {:.1} mm³ enclosed", mesh.vertices.len(), e.vertices_moved, e.max_move_mm, e.rounds, region.volume_mm3(), mesh.signed_volume());
+    (mesh, e)
 }
 
-/// The margin's outer surface, its thickness (distance to the tumor surface) and point risk
-/// at every vertex.
+/// Tumor surface on the working grid (enclosing the tumor's voxels).
+pub fn tumor_surface(roi: &Roi) -> TriMesh {
+    displayed_surface(&Mask { geometry: roi.geometry.clone(), data: roi.tumor.clone() }).0
+}
+
+/// The margin's outer surface (enclosing tumor ∪ margin, the resected region that was
+/// scored), its thickness (distance to the tumor surface) and point risk at every vertex.
 pub fn margin_surface(roi: &Roi, result: &GrowResult, tumor_target: &MeshTarget, plan: &PlanResult, config: &Config) -> MarginSurface {
-    let mesh = extract_surface(&solid_mask(roi, &result.margin), 5);
+    let (mesh, enclosure) = displayed_surface(&solid_mask(roi, &result.margin));
     let thickness_mm = mesh.vertices.iter().map(|v| (tumor_target.closest(v).0 - v).norm()).collect();
     let point_risk = mesh.vertices.iter().map(|v| point_risk(roi.mahalanobis_d2_point(&plan.model, v, config.margin.nearest_rule))).collect();
-    MarginSurface { mesh, thickness_mm, point_risk }
+    MarginSurface { mesh, thickness_mm, point_risk, enclosure }
 }
 
 /// A margin's thickness by direction from the tumor centre, on cells of `CELL_DEG` × `CELL_DEG`

@@ -66,7 +66,7 @@ impl Default for NodeParams {
             plan: PlanParams::default(),
             engine_config: String::new(),
             risk_tolerance: 0.01,
-            n_registrations: 1000,
+            n_registrations: 25_000,
             method: "both".into(),
             seed: 1,
             measured_cp_topic: "/PSM1/measured_cp".into(),

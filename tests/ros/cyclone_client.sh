@@ -5,5 +5,5 @@ node n -p service_mapping:=cyclone -p gate_topic:=/console/coag >/dev/null
 result start "$("$py" "$client" start_swab)"
 "$bin/safemargin" bag play "$root/bags/phantom_swab" --rate 4 >&2
 result stop "$("$py" "$client" stop_swab)"
-result compute "$("$py" "$client" compute 0.05 300)"
+result compute "$("$py" "$client" compute 0.05 400)"
 result late "$("$py" "$client" late)"

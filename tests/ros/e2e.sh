@@ -1,7 +1,7 @@
 source "$(dirname "$0")/lib.sh"
 node n -p gate_topic:=/console/coag >/dev/null
 "$bin/safemargin" bag play "$root/bags/phantom_swab" --rate 4 >&2
-result compute "$("$bin/safemargin_node" call compute_margin --alpha 0.05 --nr 300 --method variable --timeout 300)"
+result compute "$("$bin/safemargin_node" call compute_margin --alpha 0.05 --nr 400 --method variable --timeout 300)"
 result latched "$("$bin/safemargin_node" latched --timeout 30)"
 result status "$("$bin/safemargin_node" status --timeout 10)"
 # The node's own log: no ERROR (ros2-client logs one per silent latched topic and poll if

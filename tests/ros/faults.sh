@@ -10,7 +10,7 @@ result bad_method "$("$bin/safemargin_node" call compute_margin --method banana 
 "$bin/safemargin_node" call compute_margin --alpha 0.05 --nr 3000 --method variable --timeout 300 > "$work/first.json" &
 first=$!
 sleep 1.5
-result second "$("$bin/safemargin_node" call compute_margin --alpha 0.05 --nr 100 --timeout 60)"
+result second "$("$bin/safemargin_node" call compute_margin --alpha 0.05 --nr 400 --timeout 60)"
 result stop_while_computing "$("$bin/safemargin_node" call stop_swab --timeout 60)"
 wait $first
 result first "$(cat "$work/first.json")"

@@ -8,5 +8,5 @@ wait "$player" || true
 before=$("$bin/safemargin" bag info "$work/journal/swab_000000" --json | tr -d "\n")
 result journal_before "$before"
 node b >/dev/null
-result compute_after_restart "$("$bin/safemargin_node" call compute_margin --alpha 0.1 --nr 100 --method variable --timeout 300)"
+result compute_after_restart "$("$bin/safemargin_node" call compute_margin --alpha 0.1 --nr 200 --method variable --timeout 300)"
 result status_after_restart "$("$bin/safemargin_node" status --timeout 10)"

@@ -4,4 +4,4 @@ source "$(dirname "$0")/lib.sh"
   -p journal_dir:="$work/journal" -p gate_topic:=/console/coag > "$work/replay.log" 2>&1 &
 pids+=($!)
 sleep 4
-result compute "$("$bin/safemargin_node" call compute_margin --alpha 0.05 --nr 200 --method variable --timeout 300)"
+result compute "$("$bin/safemargin_node" call compute_margin --alpha 0.05 --nr 400 --method variable --timeout 300)"

@@ -11,7 +11,7 @@ secs="${SOAK_SECONDS:-40}"
 # The node runs with a fixed mmap threshold: blocks above 64 KiB go back to the system when
 # freed, so RSS after a computation is live memory, not what glibc keeps cached from the peak.
 export GLIBC_TUNABLES=glibc.malloc.mmap_threshold=65536
-pid=$(node n -p gate_topic:=/console/coag -p n_registrations:=200 -p risk_tolerance:=0.1 -p swab.max_points:=1500 \
+pid=$(node n -p gate_topic:=/console/coag -p n_registrations:=200 -p risk_tolerance:=0.1 -p method:=variable -p swab.max_points:=1500 \
   -p plan.segmentation:="$work/case/phantom.seg.nrrd" -p plan.initial_guess:="$work/case/initial_guess.json")
 rss() { awk '/VmRSS/ {print $2}' "/proc/$pid/status"; }
 "$bin/safemargin" bag play "$root/bags/phantom_swab" --rate 10 --for "$secs" --json > "$work/played.json" &
@@ -19,7 +19,7 @@ player=$!
 sleep 3
 rss_early=$(rss)
 # A client that gives up mid-call: the node must finish, drop the reply and keep serving.
-"$bin/safemargin_node" call compute_margin --nr 300 --timeout 300 > /dev/null 2>&1 &
+"$bin/safemargin_node" call compute_margin --nr 200 --timeout 300 > /dev/null 2>&1 &
 quitter=$!
 sleep 1.0
 kill -9 "$quitter" 2>/dev/null || true

@@ -13,6 +13,6 @@ result idle_cpu "{\"ticks\": $((t1 - t0)), \"hz\": $(getconf CLK_TCK), \"seconds
 result start "$("$bin/safemargin_node" call start_swab --timeout 20)"
 "$bin/safemargin" bag play "$root/bags/phantom_swab" --rate 4 >&2
 # A refused computation exits non-zero; its answer is the result.
-result compute "$("$bin/safemargin_node" call compute_margin --alpha 0.05 --nr 200 --method variable --timeout 120 || true)"
+result compute "$("$bin/safemargin_node" call compute_margin --alpha 0.05 --nr 400 --method variable --timeout 120 || true)"
 result status "$("$bin/safemargin_node" status --timeout 10)"
 result latched "$("$bin/safemargin_node" latched --timeout 5 || echo null)"

@@ -73,6 +73,7 @@ pub fn checked_request(req: &ComputeMarginRequest, p: &NodeParams) -> Result<(f6
     if nr > 1_000_000 {
         return Err(format!("n_registrations {nr} exceeds 1000000"));
     }
+    crate::config::check_members_for_alpha(alpha, nr).map_err(|e| e.to_string())?;
     let method = if req.method.is_empty() { p.method.as_str() } else { req.method.as_str() };
     let methods = match method {
         "variable" => Methods::Variable,
