@@ -31,11 +31,18 @@ registration:
                                # 0: raw grid (spread ~2 % small, risk 13-18 % low: not for planning)
 ensemble:
   n_registrations: 25000       # Nr, [1, 1000000]; alpha * Nr must be at least 20
-  noise_sd_mm: 1.0             # fresh N(0, sigma^2 I) noise added to every swab point
+  noise_sd_mm: auto            # sigma of the fresh N(0, sigma^2 I) noise added to every swab point:
+                               # auto = estimated from the nominal registration's residuals
+                               # (RMSE * sqrt(N / (N - 6))); a number = the configured sigma (mm)
+  noise_sd_from_residuals: true  # with a number: the estimate may raise it (it is a floor);
+                               # false: use the number as given
   bootstrap: false             # resample the swab points with replacement per member
   perturb_rotation_deg: [5.0, 5.0, 5.0]    # start perturbation half-ranges (rotation vector)
   perturb_translation_mm: [5.0, 5.0, 5.0]  # ... and translation, about the swab centroid
   wrong_fit_factor: 1.5        # wrong fit: RMSE > factor * sqrt(nominal^2 + sigma^2)
+  error_sources:               # errors the swab cannot show, drawn afresh for every member
+    tool_offset_sd_mm: 0.0     # constant tool-tip offset (calibration or kinematic error), per axis
+    segmentation_offset_sd_mm: 0.0  # the segmented surface offset along its normals
 margin:
   alpha: 0.01                  # risk tolerance, (0, 1)
   f_max: 0.8                   # largest fraction moved per iteration, (0, 1]

@@ -5,6 +5,6 @@ margin:
   alpha: 0.01                # risk tolerance: accepted probability of leaving tumor behind
 ensemble:
   n_registrations: 25000     # Nr; alpha * Nr must be at least 20
-  noise_sd_mm: 1.0           # tool-tip measurement noise sigma
+  noise_sd_mm: auto          # tool-tip noise sigma: auto (from the residuals) or mm
 grid:
   spacing_mm: 0.4            # working grid around the tumor (0.2 works, ~8x the voxels)

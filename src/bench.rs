@@ -143,7 +143,7 @@ pub fn export_peers(config: Config, real_kidney: Option<(&Path, &str)>, dir: &Pa
     let nominal = plan.register(target.as_ref())?;
     let swab_image: Vec<crate::math::Point3> = plan.swab_robot.iter().map(|p| nominal.image_from_robot * p).collect();
     let centre = crate::registration::centroid(&swab_image);
-    let mut eopts = plan.config.ensemble.clone();
+    let (mut eopts, noise) = plan.ensemble_options(&nominal, &swab_image);
     eopts.n_registrations = members;
     let seed = plan.config.seed;
     let mut sources = Vec::with_capacity(members * swab_image.len() * 3);
@@ -169,7 +169,7 @@ pub fn export_peers(config: Config, real_kidney: Option<(&Path, &str)>, dir: &Pa
         Ok((rate, iters, e.members.iter().flat_map(|m| iso16(&m.error)).collect()))
     };
     let (exact_rate, exact_it, exact_e) = time(&mesh)?;
-    let grid = GridTarget::around(surface, &swab_image, plan.ensemble_reach_mm(&swab_image), grid_mm, &mesh)?;
+    let grid = GridTarget::around(surface, &swab_image, plan.ensemble_reach_mm(&swab_image, noise.used_mm), grid_mm, &mesh)?;
     let (grid_rate, grid_it, grid_e) = time(&grid)?;
     let s = swab_image.len();
     let files = vec![

@@ -90,6 +90,176 @@ impl Default for RegistrationConfig {
     }
 }
 
+/// σ of the tool-tip measurement noise: estimated from the data (`auto`), or a value in mm.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum NoiseSd {
+    Auto,
+    Mm(f64),
+}
+
+impl Serialize for NoiseSd {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        match self {
+            NoiseSd::Auto => s.serialize_str("auto"),
+            NoiseSd::Mm(v) => s.serialize_f64(*v),
+        }
+    }
+}
+
+impl<'de> Deserialize<'de> for NoiseSd {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        struct V;
+        impl serde::de::Visitor<'_> for V {
+            type Value = NoiseSd;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("`auto` or a number of mm")
+            }
+            fn visit_str<E: serde::de::Error>(self, v: &str) -> Result<NoiseSd, E> {
+                if v == "auto" {
+                    Ok(NoiseSd::Auto)
+                } else {
+                    Err(E::invalid_value(serde::de::Unexpected::Str(v), &self))
+                }
+            }
+            fn visit_f64<E: serde::de::Error>(self, v: f64) -> Result<NoiseSd, E> {
+                Ok(NoiseSd::Mm(v))
+            }
+            fn visit_i64<E: serde::de::Error>(self, v: i64) -> Result<NoiseSd, E> {
+                Ok(NoiseSd::Mm(v as f64))
+            }
+            fn visit_u64<E: serde::de::Error>(self, v: u64) -> Result<NoiseSd, E> {
+                Ok(NoiseSd::Mm(v as f64))
+            }
+        }
+        d.deserialize_any(V)
+    }
+}
+
+impl std::fmt::Display for NoiseSd {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            NoiseSd::Auto => f.write_str("auto"),
+            NoiseSd::Mm(v) => write!(f, "{v} mm"),
+        }
+    }
+}
+
+/// Error sources beyond the measurement noise that the swab cannot show, drawn afresh for
+/// every ensemble member (the paper's remedy: put them in the model). Zero by default.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ErrorSources {
+    /// σ (mm, per axis) of a constant tool-tip offset added to all points of a member
+    /// (tool-tip calibration error, or a constant robot kinematic error at the tip).
+    pub tool_offset_sd_mm: f64,
+    /// σ (mm) of an offset of the segmented surface along its normals (segmented too large or
+    /// too small), one per member.
+    pub segmentation_offset_sd_mm: f64,
+}
+
+/// The registration ensemble (II-B), as configured.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EnsembleConfig {
+    /// Nr, the number of registrations.
+    pub n_registrations: usize,
+    /// σ of the tool-tip measurement noise: `auto` (default) estimates it from the nominal
+    /// registration's residuals; a number is the configured σ, which the estimate may raise
+    /// (`noise_sd_from_residuals: true`, default: the configured value is a floor) or which is
+    /// used as given (`false`).
+    pub noise_sd_mm: NoiseSd,
+    pub noise_sd_from_residuals: bool,
+    /// Resample the swab points with replacement for each member.
+    pub bootstrap: bool,
+    /// Perturbation half-ranges: rotation vector components (deg) about the swab centroid.
+    pub perturb_rotation_deg: [f64; 3],
+    /// Perturbation half-ranges: translation (mm).
+    pub perturb_translation_mm: [f64; 3],
+    /// A member is a wrong fit when its RMSE exceeds this factor times √(nominal² + σ²).
+    pub wrong_fit_factor: f64,
+    pub error_sources: ErrorSources,
+}
+
+impl Default for EnsembleConfig {
+    fn default() -> Self {
+        let o = EnsembleOptions::default();
+        Self {
+            n_registrations: o.n_registrations,
+            noise_sd_mm: NoiseSd::Auto,
+            noise_sd_from_residuals: true,
+            bootstrap: o.bootstrap,
+            perturb_rotation_deg: o.perturb_rotation_deg,
+            perturb_translation_mm: o.perturb_translation_mm,
+            wrong_fit_factor: o.wrong_fit_factor,
+            error_sources: ErrorSources::default(),
+        }
+    }
+}
+
+/// How σ was settled for a run (reported in the terminal, report.json, report.html and the
+/// node's reply).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct NoiseEstimate {
+    /// σ̂ = RMSE · √(N / (N − 6)): the nominal registration's RMSE over its N points (the
+    /// closest-point distances, which for a point off a smooth surface are its normal
+    /// component) with the 6 degrees of freedom of the fitted pose removed. Isotropic noise of
+    /// σ gives E[σ̂²] ≈ σ²; any other error the residuals show (mesh, deformation, tool
+    /// misalignment) raises it.
+    pub estimated_mm: f64,
+    pub residual_points: usize,
+    pub nominal_rmse_mm: f64,
+    /// The configured σ, if any.
+    pub configured_mm: Option<f64>,
+    /// The σ the ensemble drew its noise with.
+    pub used_mm: f64,
+    /// Whether the estimate decided it (else the configured value did).
+    pub from_residuals: bool,
+}
+
+/// A configured σ and the estimate disagree when they differ by more than this fraction (of
+/// the configured value); the report warns.
+pub const NOISE_DISAGREEMENT: f64 = 0.25;
+
+impl NoiseEstimate {
+    pub fn disagrees(&self) -> bool {
+        self.configured_mm.is_some_and(|c| (self.estimated_mm - c).abs() > NOISE_DISAGREEMENT * c)
+    }
+}
+
+impl EnsembleConfig {
+    /// Settle σ from the nominal registration (`rmse_mm` over `points` points).
+    pub fn noise(&self, rmse_mm: f64, points: usize) -> NoiseEstimate {
+        let dof = points.saturating_sub(6).max(1) as f64;
+        let estimated_mm = rmse_mm * (points as f64 / dof).sqrt();
+        let configured_mm = match self.noise_sd_mm {
+            NoiseSd::Auto => None,
+            NoiseSd::Mm(v) => Some(v),
+        };
+        let (used_mm, from_residuals) = match (configured_mm, self.noise_sd_from_residuals) {
+            (Some(c), false) => (c, false),
+            (Some(c), true) if c >= estimated_mm => (c, false),
+            _ => (estimated_mm, true),
+        };
+        NoiseEstimate { estimated_mm, residual_points: points, nominal_rmse_mm: rmse_mm, configured_mm, used_mm, from_residuals }
+    }
+
+    /// The ensemble's draws with σ settled (and the swab's surface normals, for the
+    /// segmentation offset).
+    pub fn options(&self, noise_sd_mm: f64, surface_normals: Vec<crate::math::Vector3>) -> EnsembleOptions {
+        EnsembleOptions {
+            n_registrations: self.n_registrations,
+            noise_sd_mm,
+            bootstrap: self.bootstrap,
+            perturb_rotation_deg: self.perturb_rotation_deg,
+            perturb_translation_mm: self.perturb_translation_mm,
+            wrong_fit_factor: self.wrong_fit_factor,
+            tool_offset_sd_mm: self.error_sources.tool_offset_sd_mm,
+            segmentation_offset_sd_mm: self.error_sources.segmentation_offset_sd_mm,
+            surface_normals,
+        }
+    }
+}
+
 /// Which margins to grow.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -183,7 +353,7 @@ pub struct Config {
     pub grid: GridConfig,
     pub surface: SurfaceConfig,
     pub registration: RegistrationConfig,
-    pub ensemble: EnsembleOptions,
+    pub ensemble: EnsembleConfig,
     pub margin: MarginConfig,
     pub report: ReportConfig,
 }
@@ -203,7 +373,7 @@ impl Default for Config {
             grid: GridConfig::default(),
             surface: SurfaceConfig::default(),
             registration: RegistrationConfig::default(),
-            ensemble: EnsembleOptions::default(),
+            ensemble: EnsembleConfig::default(),
             margin: MarginConfig::default(),
             report: ReportConfig::default(),
         }
@@ -227,7 +397,8 @@ impl Config {
         let mut c = Config::default();
         if p == Preset::Paper {
             c.ensemble.n_registrations = 25_000;
-            c.ensemble.noise_sd_mm = 1.0;
+            c.ensemble.noise_sd_mm = NoiseSd::Mm(1.0);
+            c.ensemble.noise_sd_from_residuals = false;
             c.margin.alpha = 0.01;
             c.margin.f_max = 0.8;
             c.margin.nearest_rule = NearestRule::Euclidean;
@@ -283,8 +454,17 @@ impl Config {
             return Err(ConfigError::field("ensemble.n_registrations", e.n_registrations, "Nr must be in [1, 1000000]"));
         }
         check_members_for_alpha(m.alpha, e.n_registrations)?;
-        if !(e.noise_sd_mm >= 0.0 && e.noise_sd_mm <= 20.0) {
-            return Err(ConfigError::field("ensemble.noise_sd_mm", e.noise_sd_mm, "must be in [0, 20] mm"));
+        match e.noise_sd_mm {
+            NoiseSd::Mm(v) if !(0.0..=20.0).contains(&v) => return Err(ConfigError::field("ensemble.noise_sd_mm", v, "must be `auto` or in [0, 20] mm")),
+            NoiseSd::Auto if !e.noise_sd_from_residuals => {
+                return Err(ConfigError::field("ensemble.noise_sd_from_residuals", false, "needs a number for ensemble.noise_sd_mm (with `auto` σ comes from the residuals)"))
+            }
+            _ => {}
+        }
+        for (name, v) in [("ensemble.error_sources.tool_offset_sd_mm", e.error_sources.tool_offset_sd_mm), ("ensemble.error_sources.segmentation_offset_sd_mm", e.error_sources.segmentation_offset_sd_mm)] {
+            if !(0.0..=10.0).contains(&v) {
+                return Err(ConfigError::field(name, v, "must be in [0, 10] mm"));
+            }
         }
         for a in 0..3 {
             if !(e.perturb_rotation_deg[a] >= 0.0 && e.perturb_rotation_deg[a] <= 45.0) {
@@ -363,6 +543,35 @@ mod tests {
         assert!(e.contains("alpah") && e.contains("b.yaml"), "{e}");
         let c = Config::from_yaml("registration:\n  target_points: {count: 2500}\n", Path::new("c.yaml")).unwrap();
         assert_eq!(c.registration.target_points, TargetPoints::count(2500));
+    }
+
+    #[test]
+    fn sigma_comes_from_the_residuals_with_the_configured_value_as_a_floor() {
+        let mut e = EnsembleConfig::default();
+        assert_eq!(e.noise_sd_mm, NoiseSd::Auto);
+        // 553 residuals of RMSE 1.0 mm: σ̂ = √(553/547) = 1.0055 mm.
+        let n = e.noise(1.0, 553);
+        assert!((n.estimated_mm - (553.0f64 / 547.0).sqrt()).abs() < 1e-12);
+        assert_eq!((n.used_mm, n.from_residuals, n.configured_mm), (n.estimated_mm, true, None));
+        e.noise_sd_mm = NoiseSd::Mm(0.5);
+        let n = e.noise(1.0, 553);
+        assert_eq!((n.used_mm, n.from_residuals), (n.estimated_mm, true));
+        assert!(n.disagrees());
+        e.noise_sd_mm = NoiseSd::Mm(2.0);
+        assert_eq!(e.noise(1.0, 553).used_mm, 2.0, "a configured σ above the estimate is kept");
+        e.noise_sd_from_residuals = false;
+        e.noise_sd_mm = NoiseSd::Mm(0.5);
+        assert_eq!(e.noise(1.0, 553).used_mm, 0.5);
+        // YAML: `auto` or a number; anything else names the key.
+        let c = Config::from_yaml("ensemble:\n  noise_sd_mm: 0.7\n", Path::new("n.yaml")).unwrap();
+        assert_eq!(c.ensemble.noise_sd_mm, NoiseSd::Mm(0.7));
+        let c = Config::from_yaml("ensemble:\n  noise_sd_mm: auto\n", Path::new("n.yaml")).unwrap();
+        assert_eq!(c.ensemble.noise_sd_mm, NoiseSd::Auto);
+        let err = Config::from_yaml("ensemble:\n  noise_sd_mm: big\n", Path::new("n.yaml")).unwrap_err().to_string();
+        assert!(err.contains("noise_sd_mm") && err.contains("auto"), "{err}");
+        let mut c = Config::default();
+        c.ensemble.noise_sd_from_residuals = false;
+        assert!(c.validate().unwrap_err().to_string().contains("noise_sd_from_residuals"));
     }
 
     #[test]

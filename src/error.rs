@@ -48,6 +48,8 @@ pub enum RegistrationError {
     EmptyTarget,
     #[error("ICP diverged (non-finite transform)")]
     Diverged,
+    #[error("{0}")]
+    Invalid(String),
 }
 
 /// Margin-growth failures.

@@ -14,7 +14,7 @@ use std::time::Instant;
 
 use serde::Serialize;
 
-use crate::config::{Config, Methods};
+use crate::config::{Config, Methods, NoiseEstimate};
 use crate::error::{MarginError, Result, VolumeError};
 use crate::margin::grow::{grow, GrowResult, Method};
 use crate::margin::{RiskModel, Roi};
@@ -227,6 +227,17 @@ pub struct RegistrationSummary {
     /// When the ensemble used the distance grid: its calibration, at the tumor centre (0
     /// members: the raw grid).
     pub grid_calibration: Option<GridCalibration>,
+    /// The measurement noise σ: estimated, configured, used.
+    pub noise: NoiseEstimate,
+}
+
+/// An ensemble with how it was made.
+pub struct EnsembleRun {
+    pub ensemble: Ensemble,
+    /// With the distance grid: its calibration (0 members: the raw grid).
+    pub grid_calibration: Option<GridCalibration>,
+    /// How σ was settled.
+    pub noise: NoiseEstimate,
 }
 
 /// Everything a run produced.
@@ -290,36 +301,61 @@ impl Plan {
     }
 
     /// The region the ensemble's swab can reach (mm beyond the registered swab): the
-    /// largest perturbation displacement over the swab plus 4σ of noise plus 3 mm.
-    pub fn ensemble_reach_mm(&self, swab_image: &[Point3]) -> f64 {
+    /// largest perturbation displacement over the swab plus 4σ of noise (and of the per-member
+    /// error sources) plus 3 mm.
+    pub fn ensemble_reach_mm(&self, swab_image: &[Point3], noise_sd_mm: f64) -> f64 {
         let c = crate::registration::centroid(swab_image);
         let r = swab_image.iter().map(|p| (p - c).norm()).fold(0.0, f64::max);
         let e = &self.config.ensemble;
         let rot = crate::math::Vector3::from(e.perturb_rotation_deg).norm().to_radians();
         let tr = crate::math::Vector3::from(e.perturb_translation_mm).norm();
-        rot * r + tr + 4.0 * e.noise_sd_mm + 3.0
+        let extra = e.error_sources.tool_offset_sd_mm * 3f64.sqrt() + e.error_sources.segmentation_offset_sd_mm;
+        rot * r + tr + 4.0 * (noise_sd_mm + extra) + 3.0
     }
 
-    /// II-B: the registration ensemble around the nominal registration. With point-to-plane
-    /// ICP and `ensemble_grid_mm` set, members query the O(1) nearest-triangle grid, and the
-    /// first `ensemble_grid_calibration` of them also the exact search: the ensemble is then
-    /// the calibrated grid ensemble ([`ensemble::calibrate`]; the exact ensemble, no grid built, when the
-    /// calibration covers Nr; the raw grid when it is 0), returned with its diagnostics.
-    pub fn ensemble(&self, target: &dyn Target, nominal: &Nominal, progress: &dyn Progress) -> Result<(Ensemble, Option<GridCalibration>)> {
+    /// The ensemble's draws for this swab: σ settled from the nominal registration
+    /// ([`crate::config::EnsembleConfig::noise`]) and, when the segmentation offset is drawn,
+    /// the surface's outward normals at the swab points (the normal of the nearest vertex).
+    pub fn ensemble_options(&self, nominal: &Nominal, swab_image: &[Point3]) -> (EnsembleOptions, NoiseEstimate) {
+        let e = &self.config.ensemble;
+        let noise = e.noise(nominal.fit.rmse_mm, swab_image.len());
+        let normals = if e.error_sources.segmentation_offset_sd_mm > 0.0 {
+            let s = &self.case.surface;
+            let vn = s.vertex_normals();
+            let arr: Vec<[f64; 3]> = s.vertices.iter().map(|p| [p.x, p.y, p.z]).collect();
+            let tree: kiddo::ImmutableKdTree<f64, 3> = kiddo::ImmutableKdTree::new_from_slice(&arr);
+            swab_image.iter().map(|p| vn[tree.nearest_one::<kiddo::SquaredEuclidean>(&[p.x, p.y, p.z]).item as usize]).collect()
+        } else {
+            Vec::new()
+        };
+        (e.options(noise.used_mm, normals), noise)
+    }
+
+    /// II-B: the registration ensemble around the nominal registration. σ is settled first
+    /// (from the residuals by default). With point-to-plane ICP and `ensemble_grid_mm` set,
+    /// members query the O(1) nearest-triangle grid, and the first
+    /// `ensemble_grid_calibration` of them also the exact search: the ensemble is then the
+    /// calibrated grid ensemble ([`ensemble::calibrate`]; the exact ensemble, no grid built,
+    /// when the calibration covers Nr; the raw grid when it is 0), returned with its
+    /// diagnostics.
+    pub fn ensemble(&self, target: &dyn Target, nominal: &Nominal, progress: &dyn Progress) -> Result<EnsembleRun> {
         let swab_image: Vec<Point3> = self.swab_robot.iter().map(|p| nominal.image_from_robot * p).collect();
         let reg = &self.config.registration;
-        let (opts, icp, seed) = (&self.config.ensemble, &reg.icp, self.config.seed);
+        let (opts, noise) = self.ensemble_options(nominal, &swab_image);
+        let (icp, seed) = (&reg.icp, self.config.seed);
         // A calibration that covers every member is the exact ensemble: no grid to build.
         let grid = match (reg.icp.metric, reg.ensemble_grid_mm) {
-            (IcpMetric::PointToPlane, Some(h)) if reg.ensemble_grid_calibration < opts.n_registrations => Some(crate::registration::grid::GridTarget::around(&self.case.surface, &swab_image, self.ensemble_reach_mm(&swab_image), h, target)?),
+            (IcpMetric::PointToPlane, Some(h)) if reg.ensemble_grid_calibration < opts.n_registrations => {
+                Some(crate::registration::grid::GridTarget::around(&self.case.surface, &swab_image, self.ensemble_reach_mm(&swab_image, noise.used_mm), h, target)?)
+            }
             _ => None,
         };
         let calibration = grid.as_ref().map_or(0, |_| reg.ensemble_grid_calibration.min(opts.n_registrations));
         progress.phase("ensemble", (opts.n_registrations + calibration) as u64);
         let tick = || progress.tick();
-        let out = match &grid {
+        let (ensemble, grid_calibration) = match &grid {
             Some(g) => {
-                let raw = ensemble::run(&swab_image, g, opts, icp, nominal.fit.rmse_mm, seed, true, Some(&tick))?;
+                let raw = ensemble::run(&swab_image, g, &opts, icp, nominal.fit.rmse_mm, seed, true, Some(&tick))?;
                 let exact = match calibration {
                     0 => Ensemble::default(),
                     m => ensemble::run(&swab_image, target, &EnsembleOptions { n_registrations: m, ..opts.clone() }, icp, nominal.fit.rmse_mm, seed, true, Some(&tick))?,
@@ -327,10 +363,10 @@ impl Plan {
                 let (e, c) = ensemble::calibrate(&raw, &exact, seed, &self.case.tumor_probe_points());
                 (e, Some(c))
             }
-            None => (ensemble::run(&swab_image, target, opts, icp, nominal.fit.rmse_mm, seed, true, Some(&tick))?, None),
+            None => (ensemble::run(&swab_image, target, &opts, icp, nominal.fit.rmse_mm, seed, true, Some(&tick))?, None),
         };
         progress.done();
-        Ok(out)
+        Ok(EnsembleRun { ensemble, grid_calibration, noise })
     }
 
     /// The whole pipeline.
@@ -346,7 +382,7 @@ impl Plan {
         timings.nominal_registration_s = t.elapsed().as_secs_f64();
 
         let t = Instant::now();
-        let (ens, grid_calibration) = self.ensemble(target.as_ref(), &nominal, progress)?;
+        let EnsembleRun { ensemble: ens, grid_calibration, noise } = self.ensemble(target.as_ref(), &nominal, progress)?;
         timings.ensemble_s = t.elapsed().as_secs_f64();
 
         let t = Instant::now();
@@ -398,6 +434,7 @@ impl Plan {
                 (e * c - c).norm()
             }),
             grid_calibration,
+            noise,
         };
         Ok(PlanResult { nominal, ensemble: ens, registration, roi, model, margins, timings })
     }

@@ -173,7 +173,7 @@ pub fn run(config: &Config, opts: &ValidateOptions, progress: &dyn Fn(usize, usi
         let truth_image_from_robot = swab.robot_from_image.inverse();
         plan.truth = Some(truth_image_from_robot);
         let nominal = plan.register(target.as_ref())?;
-        let (ens, _) = plan.ensemble(target.as_ref(), &nominal, &())?;
+        let ens = plan.ensemble(target.as_ref(), &nominal, &())?.ensemble;
         let model = crate::pipeline::risk_model(&ens, cfg.margin.exclude_wrong_fits, grid.spacing_mm, cfg.margin.quantisation_variance);
         // Displayed position of a point truly at y: nominal · truth⁻¹ · y.
         let displayed_from_true = nominal.image_from_robot * truth_image_from_robot.inverse();
@@ -211,7 +211,7 @@ pub fn run(config: &Config, opts: &ValidateOptions, progress: &dyn Fn(usize, usi
         let mut risks: Vec<Vec<f64>> = vec![Vec::new(); margins.len()];
         for k in 0..opts.out_of_sample {
             plan.config.seed = cfg.seed.wrapping_add(1_000_003 * (k as u64 + 1));
-            let (ens, _) = plan.ensemble(target.as_ref(), &nominal, &())?;
+            let ens = plan.ensemble(target.as_ref(), &nominal, &())?.ensemble;
             let model = crate::pipeline::risk_model(&ens, cfg.margin.exclude_wrong_fits, grid.spacing_mm, cfg.margin.quantisation_variance);
             for (j, (_, _, m)) in margins.iter().enumerate() {
                 let (hits, n) = risk_of_margin(&roi, &model, m, criterion)?;

@@ -235,6 +235,8 @@ fn the_node_replays_a_bag_through_the_live_code_path() {
     let expect = rec.points().len();
     assert!(expect > 500);
     assert!(r["compute"]["message"].as_str().unwrap().contains(&format!("from {expect} swab points")), "{} (expected {expect})", r["compute"]["message"]);
+    // σ was settled from the data and the reply says so.
+    assert!(r["compute"]["message"].as_str().unwrap().contains("swab noise sigma") && r["compute"]["message"].as_str().unwrap().contains("estimated from the residuals"), "{}", r["compute"]["message"]);
 }
 
 #[test]

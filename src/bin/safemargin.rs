@@ -271,9 +271,14 @@ struct Common {
     /// Risk tolerance α: the accepted probability that tumor is left behind.
     #[arg(long)]
     alpha: Option<f64>,
-    /// Measurement noise σ of the ensemble (mm).
+    /// The configured tool-tip noise σ (mm). By default σ is estimated from the nominal
+    /// registration's residuals and this is a floor the estimate may exceed; with
+    /// --sigma-as-given it is used as is. A warning is printed when the two disagree by 25 %.
     #[arg(long)]
     sigma: Option<f64>,
+    /// Use --sigma (or the configured σ) as given instead of estimating σ from the residuals.
+    #[arg(long)]
+    sigma_as_given: bool,
     /// Working grid spacing (mm).
     #[arg(long)]
     spacing: Option<f64>,
@@ -326,7 +331,10 @@ impl Common {
             c.margin.alpha = v;
         }
         if let Some(v) = self.sigma {
-            c.ensemble.noise_sd_mm = v;
+            c.ensemble.noise_sd_mm = safemargin::config::NoiseSd::Mm(v);
+        }
+        if self.sigma_as_given {
+            c.ensemble.noise_sd_from_residuals = false;
         }
         if let Some(v) = self.spacing {
             c.grid.spacing_mm = v;
@@ -421,6 +429,16 @@ fn init_logging(quiet: bool) {
     let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_target(false).try_init();
 }
 
+/// How σ was settled, in words.
+fn noise_line(n: &safemargin::config::NoiseEstimate) -> String {
+    let est = format!("estimated {:.2} mm from {} residuals (RMSE {:.2} mm × √(N/(N − 6)))", n.estimated_mm, n.residual_points, n.nominal_rmse_mm);
+    match (n.configured_mm, n.from_residuals) {
+        (None, _) => format!("{:.2} mm, {est}", n.used_mm),
+        (Some(c), true) => format!("{:.2} mm, {est}; the configured {c} mm is a floor", n.used_mm),
+        (Some(c), false) => format!("{:.2} mm (configured {c} mm); {est}", n.used_mm),
+    }
+}
+
 fn print_run(s: &app::RunSummary, json: bool, quiet: bool) -> anyhow::Result<()> {
     if json {
         println!("{}", serde_json::to_string_pretty(s)?);
@@ -431,6 +449,7 @@ fn print_run(s: &app::RunSummary, json: bool, quiet: bool) -> anyhow::Result<()>
         "registration: {} to {} target points, nominal RMSE {:.2} mm ({} iterations, start {} of {}); ensemble of {} ({} converged, {} wrong fits), error at tumor {:.2} mm RMS, R² on start offset {:.2}",
         r.metric, r.target_points, r.nominal_rmse_mm, r.nominal_iterations, r.best_start, r.starts_tried, r.members, r.members_converged, r.wrong_fits, r.error_rms_at_tumor_mm, r.r2_error_on_perturbation
     );
+    println!("swab noise σ: {}", noise_line(&r.noise));
     if let Some(c) = r.grid_calibration {
         println!(
             "grid calibration: {} exact members; exact minus grid at the tumor {:.3} mm RMS; spread {:.3} mm exact vs {:.3} mm raw grid; exact variance not carried over {:.1} % over the tumor (warns above 5 %)",

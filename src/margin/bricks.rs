@@ -52,6 +52,15 @@ struct Brick {
     dirty: bool,
 }
 
+/// A brick's bounds, as the search reads them.
+#[derive(Clone, Copy)]
+struct Hot {
+    min_d: f64,
+    centre: Point3,
+    radius: f64,
+    outward: Vector3,
+}
+
 /// A range of a brick's items (2×2×2 voxels) with its nearest distance to the tumor.
 #[derive(Clone, Copy)]
 struct Cell {
@@ -78,6 +87,9 @@ pub struct Bricks {
     by_key: HashMap<[i64; 3], usize>,
     /// Non-empty bricks by (min distance, key), rebuilt by [`Bricks::refresh`].
     order: Vec<usize>,
+    /// What the search reads of every brick, in `order` (contiguous: the search walks every
+    /// brick per member, and the full brick records are large).
+    hot: Vec<Hot>,
     len: usize,
     focus: Point3,
     /// Largest whole-voxel shift per axis kept in a brick's shift table.
@@ -114,7 +126,7 @@ impl Bricks {
     pub fn new(spacing_mm: f64, focus: Point3) -> Self {
         let voxels_per_brick = ((BRICK_MM / spacing_mm).round() as usize).max(2);
         let shift_radius = ((SHIFT_TABLE_MM / spacing_mm).ceil() as i32).clamp(2, 16);
-        Self { voxels_per_brick, slots: Vec::new(), by_key: HashMap::new(), order: Vec::new(), len: 0, focus, shift_radius }
+        Self { voxels_per_brick, slots: Vec::new(), by_key: HashMap::new(), order: Vec::new(), hot: Vec::new(), len: 0, focus, shift_radius }
     }
 
     pub fn len(&self) -> usize {
@@ -220,6 +232,10 @@ impl Bricks {
         }
         let mut order: Vec<usize> = (0..self.slots.len()).filter(|&s| !self.slots[s].items.is_empty()).collect();
         order.sort_unstable_by(|&x, &y| self.slots[x].min_d.total_cmp(&self.slots[y].min_d).then(self.slots[x].key.cmp(&self.slots[y].key)));
+        self.hot = order.iter().map(|&s| {
+            let b = &self.slots[s];
+            Hot { min_d: b.min_d, centre: b.centre, radius: b.radius, outward: b.outward }
+        }).collect();
         self.order = order;
     }
 
@@ -380,11 +396,18 @@ pub fn dilate26(mask: &[u8], dims: [usize; 3]) -> Vec<u8> {
     let strides = [1, dims[0], dims[0] * dims[1]];
     for a in 0..3 {
         let src = cur.clone();
-        for (v, out) in cur.iter_mut().enumerate() {
-            let c = (v / strides[a]) % dims[a];
-            let lo = c > 0 && src[v - strides[a]] != 0;
-            let hi = c + 1 < dims[a] && src[v + strides[a]] != 0;
-            *out |= (lo || hi) as u8;
+        let s = strides[a];
+        let mut v = 0;
+        for k in 0..dims[2] {
+            for j in 0..dims[1] {
+                for i in 0..dims[0] {
+                    let c = [i, j, k][a];
+                    if src[v] == 0 && ((c > 0 && src[v - s] != 0) || (c + 1 < dims[a] && src[v + s] != 0)) {
+                        cur[v] = 1;
+                    }
+                    v += 1;
+                }
+            }
         }
     }
     cur
@@ -532,17 +555,20 @@ impl HitTest<'_> {
     fn search(&self, bricks: &Bricks, member: usize, reach: f64, skip: impl Fn(u32) -> bool, mut visit: impl FnMut(f64, u32) -> bool) -> Option<(f64, u32)> {
         let (a, m, lin) = (&self.affines[member], &self.views[member], self.lin[member]);
         for towards in [true, false] {
-            for &s in &bricks.order {
-                let b = &bricks.slots[s];
-                if b.min_d > reach {
+            for (&s, hot) in bricks.order.iter().zip(&bricks.hot) {
+                if hot.min_d > reach {
                     break;
                 }
-                let v = apply(a, &b.centre) - b.centre;
-                if (v.dot(&b.outward) < 0.0) != towards {
+                let v = apply(a, &hot.centre) - hot.centre;
+                if (v.dot(&hot.outward) < 0.0) != towards {
                     continue;
                 }
-                let disp = v.norm() + lin * (b.radius + self.offset_radius) + self.slack;
-                if b.min_d > disp || (self.use_shift_tables && !self.brick_may_hit(bricks, b, m, &v, lin)) {
+                let disp = v.norm() + lin * (hot.radius + self.offset_radius) + self.slack;
+                if hot.min_d > disp {
+                    continue;
+                }
+                let b = &bricks.slots[s];
+                if self.use_shift_tables && !self.brick_may_hit(bricks, b, m, &v, lin) {
                     continue;
                 }
                 for c in &b.cells {

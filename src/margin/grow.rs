@@ -330,7 +330,10 @@ pub fn grow(roi: &Roi, model: &RiskModel, method: Method, opts: &GrowOptions, pr
             hit_stamp[v as usize] = stamp;
         }
         let is_hit = |v: u32| hit_stamp[v as usize] == stamp;
-        let f = opts.f_max * (risk - opts.alpha).max(0.0) / (1.0 - opts.alpha);
+        // f decays linearly as the quantity the loop stops on (the upper bound, or the
+        // estimate) nears α.
+        let stop_on = if opts.stop_on_upper_bound { upper } else { risk };
+        let f = opts.f_max * (stop_on - opts.alpha).max(0.0) / (1.0 - opts.alpha);
         let base = match opts.transfer_base {
             TransferBase::Shell => shell.len(),
             TransferBase::AtRisk => shell.iter().filter(|e| e.at_risk || is_hit(e.idx)).count(),

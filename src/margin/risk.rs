@@ -139,27 +139,6 @@ pub fn point_risk(d2: f64) -> f64 {
     }
 }
 
-/// Wilson score interval upper bound (95 %, z = 1.96) for `k` hits in `n` trials.
-///
-/// ```
-/// use safemargin::margin::risk::wilson_upper;
-/// // 25 of 2500 members hit: the estimate is 1 %, the 95 % upper bound about 1.47 %.
-/// let u = wilson_upper(25, 2500);
-/// assert!(u > 0.0145 && u < 0.0150, "{u}");
-/// ```
-pub fn wilson_upper(k: usize, n: usize) -> f64 {
-    if n == 0 {
-        return 1.0;
-    }
-    let z = 1.959_963_984_540_054_f64;
-    let n_f = n as f64;
-    let p = k as f64 / n_f;
-    let z2 = z * z;
-    let centre = p + z2 / (2.0 * n_f);
-    let half = z * (p * (1.0 - p) / n_f + z2 / (4.0 * n_f * n_f)).sqrt();
-    ((centre + half) / (1.0 + z2 / n_f)).min(1.0)
-}
-
 /// Tumor membership on an axis-aligned isotropic grid (nearest-voxel test).
 pub struct TumorLookup<'a> {
     pub origin: Point3,
@@ -349,11 +328,18 @@ mod tests {
     }
 
     #[test]
-    fn wilson_bound_brackets_the_estimate() {
-        assert!(wilson_upper(0, 1000) > 0.0 && wilson_upper(0, 1000) < 0.004);
-        let u = wilson_upper(10, 1000);
-        assert!(u > 0.01 && u < 0.02, "{u}");
-        assert_eq!(wilson_upper(5, 0), 1.0);
+    fn the_upper_bound_is_where_seeing_that_few_has_five_percent_probability() {
+        use statrs::distribution::{Binomial, DiscreteCDF};
+        for (k, n) in [(0usize, 1000usize), (3, 500), (20, 2000), (223, 25_000), (2500, 25_000)] {
+            let u = upper_bound_95(k, n);
+            assert!(u > k as f64 / n as f64, "{k}/{n}: {u}");
+            // P(X ≤ k | p = u) = 5 %, and above u it is less.
+            let at = Binomial::new(u, n as u64).unwrap().cdf(k as u64);
+            assert!((at - 0.05).abs() < 1e-6, "{k}/{n}: P(X ≤ k) = {at} at the bound {u}");
+            assert!(Binomial::new(u * 1.01, n as u64).unwrap().cdf(k as u64) < 0.05);
+        }
+        assert_eq!(upper_bound_95(5, 5), 1.0);
+        assert_eq!(upper_bound_95(0, 0), 1.0);
     }
 
     #[test]

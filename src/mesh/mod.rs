@@ -131,6 +131,11 @@ impl TriMesh {
     /// `n` points uniformly distributed over the area of the triangles for which `keep`
     /// returns true.
     pub fn sample_surface<R: Rng>(&self, n: usize, keep: impl Fn(usize) -> bool, rng: &mut R) -> Vec<Point3> {
+        self.sample_surface_with_faces(n, keep, rng).into_iter().map(|(p, _)| p).collect()
+    }
+
+    /// [`TriMesh::sample_surface`], with the triangle each point lies on.
+    pub fn sample_surface_with_faces<R: Rng>(&self, n: usize, keep: impl Fn(usize) -> bool, rng: &mut R) -> Vec<(Point3, usize)> {
         let mut cum = Vec::with_capacity(self.triangles.len());
         let mut ids = Vec::with_capacity(self.triangles.len());
         let mut total = 0.0;
@@ -154,7 +159,7 @@ impl TriMesh {
                     u = 1.0 - u;
                     v = 1.0 - v;
                 }
-                a + (b - a) * u + (c - a) * v
+                (a + (b - a) * u + (c - a) * v, ids[pos])
             })
             .collect()
     }

@@ -57,75 +57,159 @@ impl Default for TumorPlacement {
     }
 }
 
-/// Kidney and tumor masks on one grid.
+/// Kidney and tumor masks on one grid, and the continuous shapes they were voxelised from.
 #[derive(Debug, Clone)]
 pub struct PhantomCase {
     /// Kidney tissue (tumor voxels excluded).
     pub kidney: Mask,
     pub tumor: Mask,
     pub tumor_centre: Point3,
+    pub kidney_shape: ProceduralKidney,
+    pub tumor_shape: AnalyticTumor,
 }
 
 fn smooth_lobes(dir: &Vector3, lobes: &[(Vector3, f64)]) -> f64 {
     lobes.iter().map(|(d, a)| a * (3.0 * dir.dot(d)).cos()).sum()
 }
 
-/// Procedurally generated right kidney (≈ 110 × 60 × 45 mm bean with a hilum) on a
-/// CT-like anisotropic grid (0.7 × 0.7 × 1.0 mm, LPS), with a tumor implanted at the
-/// exposed anterolateral surface.
-pub fn procedural_kidney(placement: &TumorPlacement, seed: u64) -> Result<PhantomCase, VolumeError> {
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x6b69_646e_6579);
-    // Kidney frame: u = long axis, v = medio-lateral (medial = +v), w = antero-posterior.
-    let centre = Point3::new(-70.0, 20.0, -150.0);
-    let tilt = UnitQuat::from_scaled_axis(Vector3::new(0.0, 0.25, 0.0)) * UnitQuat::from_scaled_axis(Vector3::new(0.2, 0.0, 0.0));
-    let axes = tilt.to_rotation_matrix().into_inner();
-    // columns: u -> mostly z (S-I), v -> mostly x (medial for a right kidney is +x), w -> y
-    let frame = axes * Matrix3::new(0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 1.0, 0.0, 0.0);
-    let (a, b, c) = (55.0, 29.0, 22.0);
-    let lobes: Vec<(Vector3, f64)> = (0..4)
-        .map(|_| {
-            let d = Vector3::new(rng.random::<f64>() - 0.5, rng.random::<f64>() - 0.5, rng.random::<f64>() - 0.5).normalize();
-            (d, 0.03 * (rng.random::<f64>() - 0.5))
-        })
-        .collect();
-    let spacing = [0.7, 0.7, 1.0];
-    let half = [48.0 + 25.0, 48.0 + 25.0, 60.0 + 25.0];
-    let dims = [(2.0 * half[0] / spacing[0]) as usize, (2.0 * half[1] / spacing[1]) as usize, (2.0 * half[2] / spacing[2]) as usize];
-    let origin = Point3::new(centre.x - half[0], centre.y - half[1], centre.z - half[2]);
-    let g = Geometry::new(dims, origin, Matrix3::from_diagonal(&Vector3::new(spacing[0], spacing[1], spacing[2])))?;
-    let inv = frame.transpose();
-    let inside_kidney = |p: &Point3| -> bool {
-        let l = inv * (p - centre);
+/// The procedural kidney as a continuous shape: a bean (an ellipsoid bent along its long
+/// axis, with low-frequency lobes) with a hilum notch, in LPS mm.
+#[derive(Debug, Clone)]
+pub struct ProceduralKidney {
+    centre: Point3,
+    /// Image → kidney frame (u long axis, v medio-lateral, w antero-posterior).
+    inv: Matrix3,
+    semi_axes: [f64; 3],
+    lobes: Vec<(Vector3, f64)>,
+}
+
+impl ProceduralKidney {
+    /// The kidney of `seed` (the same draws as always: the built-in case is unchanged).
+    pub fn new(seed: u64) -> Self {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x6b69_646e_6579);
+        // Kidney frame: u = long axis, v = medio-lateral (medial = +v), w = antero-posterior.
+        let centre = Point3::new(-70.0, 20.0, -150.0);
+        let tilt = UnitQuat::from_scaled_axis(Vector3::new(0.0, 0.25, 0.0)) * UnitQuat::from_scaled_axis(Vector3::new(0.2, 0.0, 0.0));
+        let axes = tilt.to_rotation_matrix().into_inner();
+        // columns: u -> mostly z (S-I), v -> mostly x (medial for a right kidney is +x), w -> y
+        let frame = axes * Matrix3::new(0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 1.0, 0.0, 0.0);
+        let lobes: Vec<(Vector3, f64)> = (0..4)
+            .map(|_| {
+                let d = Vector3::new(rng.random::<f64>() - 0.5, rng.random::<f64>() - 0.5, rng.random::<f64>() - 0.5).normalize();
+                (d, 0.03 * (rng.random::<f64>() - 0.5))
+            })
+            .collect();
+        Self { centre, inv: frame.transpose(), semi_axes: [55.0, 29.0, 22.0], lobes }
+    }
+
+    pub fn centre(&self) -> Point3 {
+        self.centre
+    }
+
+    /// Is the image point `p` (LPS mm) inside the kidney?
+    pub fn inside(&self, p: &Point3) -> bool {
+        let [a, b, c] = self.semi_axes;
+        let l = self.inv * (p - self.centre);
         let (u, mut v, w) = (l.x, l.y, l.z);
         // Bean: bend the medio-lateral coordinate with the long axis.
         v += 0.006 * u * u - 6.0;
         let r = ((u / a).powi(2) + (v / b).powi(2) + (w / c).powi(2)).sqrt();
         let dir = Vector3::new(u / a, v / b, w / c).normalize();
-        if r > 1.0 + smooth_lobes(&dir, &lobes) {
+        if r > 1.0 + smooth_lobes(&dir, &self.lobes) {
             return false;
         }
         // Hilum: a notch on the medial side.
         let hilum = Vector3::new(u, v - (b - 2.0), w * 1.3);
         hilum.norm() > 15.0
-    };
+    }
+}
+
+/// Procedurally generated right kidney (≈ 110 × 60 × 45 mm bean with a hilum) on a
+/// CT-like anisotropic grid (0.7 × 0.7 × 1.0 mm, LPS), with a tumor implanted at the
+/// exposed anterolateral surface. The masks are voxelised (a voxel is in when its centre is)
+/// from the continuous shapes, which the case keeps.
+pub fn procedural_kidney(placement: &TumorPlacement, seed: u64) -> Result<PhantomCase, VolumeError> {
+    let shape = ProceduralKidney::new(seed);
+    let centre = shape.centre();
+    let spacing = [0.7, 0.7, 1.0];
+    let half = [48.0 + 25.0, 48.0 + 25.0, 60.0 + 25.0];
+    let dims = [(2.0 * half[0] / spacing[0]) as usize, (2.0 * half[1] / spacing[1]) as usize, (2.0 * half[2] / spacing[2]) as usize];
+    let origin = Point3::new(centre.x - half[0], centre.y - half[1], centre.z - half[2]);
+    let g = Geometry::new(dims, origin, Matrix3::from_diagonal(&Vector3::new(spacing[0], spacing[1], spacing[2])))?;
     let mut kidney = Mask::empty(g.clone());
-    kidney.data.par_iter_mut().enumerate().for_each(|(idx, v)| *v = inside_kidney(&g.world_of(idx)) as u8);
-    let tumor = implant_tumor(&kidney, placement, seed)?;
-    let centre = tumor.1;
-    let mut tumor_mask = tumor.0;
+    kidney.data.par_iter_mut().enumerate().for_each(|(idx, v)| *v = shape.inside(&g.world_of(idx)) as u8);
+    let (mut tumor_mask, tumor) = implant_tumor(&kidney, placement, seed)?;
     for (k, t) in kidney.data.iter_mut().zip(&tumor_mask.data) {
         if *t != 0 {
             *k = 0;
         }
     }
     tumor_mask.geometry = g;
-    Ok(PhantomCase { kidney, tumor: tumor_mask, tumor_centre: centre })
+    Ok(PhantomCase { kidney, tumor: tumor_mask, tumor_centre: tumor.centre, kidney_shape: shape, tumor_shape: tumor })
+}
+
+/// An implanted tumor as a continuous, star-shaped solid (an ellipsoid or a lobulated
+/// sphere) about its centre, in LPS mm.
+#[derive(Debug, Clone)]
+pub struct AnalyticTumor {
+    pub centre: Point3,
+    orient: UnitQuat,
+    shape: TumorShape,
+    lobes: Vec<(Vector3, f64)>,
+    lobe_norm: f64,
+}
+
+impl AnalyticTumor {
+    /// Radius of the tumor along the unit direction `u` of its own frame.
+    fn radius_along(&self, u: &Vector3) -> f64 {
+        match self.shape {
+            TumorShape::Ellipsoid { diameters_mm: d } => 1.0 / ((2.0 * u.x / d[0]).powi(2) + (2.0 * u.y / d[1]).powi(2) + (2.0 * u.z / d[2]).powi(2)).sqrt(),
+            TumorShape::Irregular { diameter_mm, roughness } => {
+                let bump: f64 = self.lobes.iter().map(|(d, a)| a * (2.0 * u.dot(d)).cos()).sum::<f64>() / self.lobe_norm;
+                diameter_mm / 2.0 * (1.0 + roughness * bump)
+            }
+        }
+    }
+
+    /// Is the image point `p` inside the tumor?
+    pub fn inside(&self, p: &Point3) -> bool {
+        let l = self.orient.inverse() * (p - self.centre);
+        let r = l.norm();
+        if r == 0.0 {
+            return true;
+        }
+        match self.shape {
+            TumorShape::Ellipsoid { diameters_mm: d } => (2.0 * l.x / d[0]).powi(2) + (2.0 * l.y / d[1]).powi(2) + (2.0 * l.z / d[2]).powi(2) <= 1.0,
+            TumorShape::Irregular { .. } => r <= self.radius_along(&(l / r)),
+        }
+    }
+
+    pub fn max_radius(&self) -> f64 {
+        self.shape.max_radius()
+    }
+
+    /// `n` points on the tumor's surface, one per direction of a Fibonacci sphere (about
+    /// √(4π/n) rad apart: 0.14 mm at a 15 mm radius for n = 150 000).
+    pub fn surface_points(&self, n: usize) -> Vec<Point3> {
+        let golden = std::f64::consts::PI * (3.0 - 5f64.sqrt());
+        (0..n)
+            .into_par_iter()
+            .map(|k| {
+                let z = 1.0 - 2.0 * (k as f64 + 0.5) / n as f64;
+                let r = (1.0 - z * z).max(0.0).sqrt();
+                let phi = golden * k as f64;
+                let u = Vector3::new(r * phi.cos(), r * phi.sin(), z);
+                self.centre + self.orient * (u * self.radius_along(&u))
+            })
+            .collect()
+    }
 }
 
 /// Implant a tumor into a kidney mask: at the kidney surface point farthest along
 /// `site_direction`, the tumor centre `depth_mm` below the surface along the inward normal.
-/// Returns the tumor mask (same grid) and its centre.
-pub fn implant_tumor(kidney: &Mask, placement: &TumorPlacement, seed: u64) -> Result<(Mask, Point3), VolumeError> {
+/// Returns the tumor mask (same grid; a voxel is in when its centre is) and the continuous
+/// tumor.
+pub fn implant_tumor(kidney: &Mask, placement: &TumorPlacement, seed: u64) -> Result<(Mask, AnalyticTumor), VolumeError> {
     let dir = Vector3::from(placement.site_direction);
     if !(dir.norm() > 0.0 && dir.iter().all(|v| v.is_finite())) {
         return Err(VolumeError::Geometry("tumor site direction must be a non-zero vector".into()));
@@ -154,22 +238,8 @@ pub fn implant_tumor(kidney: &Mask, placement: &TumorPlacement, seed: u64) -> Re
     let lobes: Vec<(Vector3, f64)> = (0..5)
         .map(|_| (Vector3::new(rng.random::<f64>() - 0.5, rng.random::<f64>() - 0.5, rng.random::<f64>() - 0.5).normalize(), rng.random::<f64>() * 2.0 - 1.0))
         .collect();
-    let norm: f64 = lobes.iter().map(|l| l.1.abs()).sum::<f64>().max(1e-9);
-    let inside = |p: &Point3| -> bool {
-        let l = orient.inverse() * (p - centre);
-        match placement.shape {
-            TumorShape::Ellipsoid { diameters_mm: d } => (2.0 * l.x / d[0]).powi(2) + (2.0 * l.y / d[1]).powi(2) + (2.0 * l.z / d[2]).powi(2) <= 1.0,
-            TumorShape::Irregular { diameter_mm, roughness } => {
-                let r = l.norm();
-                if r == 0.0 {
-                    return true;
-                }
-                let u = l / r;
-                let bump: f64 = lobes.iter().map(|(d, a)| a * (2.0 * u.dot(d)).cos()).sum::<f64>() / norm;
-                r <= diameter_mm / 2.0 * (1.0 + roughness * bump)
-            }
-        }
-    };
+    let lobe_norm: f64 = lobes.iter().map(|l| l.1.abs()).sum::<f64>().max(1e-9);
+    let analytic = AnalyticTumor { centre, orient, shape: placement.shape, lobes, lobe_norm };
     let rmax = placement.shape.max_radius();
     if !(rmax > 0.0 && rmax.is_finite()) {
         return Err(VolumeError::Geometry(format!("tumor size {rmax} mm must be positive")));
@@ -194,7 +264,7 @@ pub fn implant_tumor(kidney: &Mask, placement: &TumorPlacement, seed: u64) -> Re
     for k in lo[2]..hi[2] {
         for j in lo[1]..hi[1] {
             for i in lo[0]..hi[0] {
-                if inside(&g.world([i as f64, j as f64, k as f64])) {
+                if analytic.inside(&g.world([i as f64, j as f64, k as f64])) {
                     let idx = g.linear(i, j, k);
                     tumor.data[idx] = 1;
                 }
@@ -204,7 +274,7 @@ pub fn implant_tumor(kidney: &Mask, placement: &TumorPlacement, seed: u64) -> Re
     if tumor.count() == 0 {
         return Err(VolumeError::Geometry("implanted tumor is empty (smaller than a voxel?)".into()));
     }
-    Ok((tumor, centre))
+    Ok((tumor, analytic))
 }
 
 /// Swab simulation settings.
@@ -253,8 +323,95 @@ pub fn ground_truth_robot_from_image(seed: u64) -> Iso3 {
 }
 
 /// Simulate a swab over a patch of about `coverage` of the exposed surface of `organ`
-/// (kidney ∪ tumor surface, image frame).
+/// (kidney ∪ tumor surface, image frame): points sampled on the mesh, isotropic noise.
 pub fn simulate_swab(organ: &TriMesh, opts: &SwabOptions, seed: u64) -> Result<SimulatedSwab, VolumeError> {
+    simulate_swab_with(organ, opts, seed, None)
+}
+
+/// A smooth non-rigid deformation between CT and surgery: tissue at y (image mm) is at
+/// y + peak · sin(2π k·(y − origin)/λ + φ) · d during surgery (a plane wave: `peak_mm` at its
+/// crests, wavelength λ, unit direction d of the displacement, unit wave direction k).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Deformation {
+    pub peak_mm: f64,
+    pub wavelength_mm: f64,
+    pub direction: [f64; 3],
+    pub wave: [f64; 3],
+    pub origin: [f64; 3],
+    pub phase: f64,
+}
+
+impl Deformation {
+    /// A seeded deformation of `peak_mm` and `wavelength_mm` with its phase set so that the
+    /// crest lies at `at` (the displacement is largest there).
+    pub fn seeded(peak_mm: f64, wavelength_mm: f64, at: Point3, seed: u64) -> Self {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x6465_666f);
+        let dir = |rng: &mut rand_chacha::ChaCha8Rng| Vector3::new(rng.random::<f64>() - 0.5, rng.random::<f64>() - 0.5, rng.random::<f64>() - 0.5).normalize();
+        let d = dir(&mut rng);
+        let k = dir(&mut rng);
+        Self { peak_mm, wavelength_mm, direction: d.into(), wave: k.into(), origin: at.coords.into(), phase: std::f64::consts::FRAC_PI_2 }
+    }
+
+    /// Where tissue at CT position `y` is during surgery.
+    pub fn apply(&self, y: &Point3) -> Point3 {
+        let arg = 2.0 * std::f64::consts::PI * Vector3::from(self.wave).dot(&(y - Point3::from(self.origin))) / self.wavelength_mm + self.phase;
+        y + Vector3::from(self.direction) * (self.peak_mm * arg.sin())
+    }
+}
+
+/// How a simulated swab departs from the model the ensemble assumes.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SwabReality {
+    /// σ along the tool axis, as a multiple of `SwabOptions::noise_sd_mm` (1: isotropic).
+    pub axial_noise_factor: f64,
+    /// A constant error of the tool-tip calibration along the tool axis (mm; positive:
+    /// reported deeper than the true contact).
+    pub tool_offset_mm: f64,
+    /// Tissue deformation between CT and surgery (the swab touches the deformed surface).
+    pub deformation: Option<Deformation>,
+}
+
+impl Default for SwabReality {
+    fn default() -> Self {
+        Self { axial_noise_factor: 1.0, tool_offset_mm: 0.0, deformation: None }
+    }
+}
+
+/// Where a simulated swab comes from when it must not share the model's discretisation:
+/// the organ's true surface (the boundary of `inside`, kidney ∪ tumor), onto which each point
+/// sampled on the mesh is moved along the mesh normal, and how the measurement departs from
+/// the model.
+pub struct TrueSurface<'a> {
+    pub inside: &'a (dyn Fn(&Point3) -> bool + Sync),
+    pub reality: SwabReality,
+}
+
+/// The point where the segment p + t·n, |t| ≤ `reach`, crosses the boundary of `inside`
+/// (bisection to 10⁻⁶ mm), if its ends lie on opposite sides.
+pub fn project_to_boundary(inside: &(dyn Fn(&Point3) -> bool + Sync), p: &Point3, n: &Vector3, reach: f64) -> Option<Point3> {
+    let (mut a, mut b) = (-reach, reach);
+    let ia = inside(&(p + n * a));
+    if ia == inside(&(p + n * b)) {
+        return None;
+    }
+    while b - a > 1e-6 {
+        let m = 0.5 * (a + b);
+        if inside(&(p + n * m)) == ia {
+            a = m;
+        } else {
+            b = m;
+        }
+    }
+    Some(p + n * (0.5 * (a + b)))
+}
+
+/// [`simulate_swab`], or with `truth` a swab of the true surface: each sample moved onto it
+/// (samples whose segment along the mesh normal does not cross it, within 3 mm, are drawn
+/// again), moved by the deformation, then noise (σ across the tool axis, `axial_noise_factor`·σ
+/// along it) and the tool offset. The tool axis points into the organ, against
+/// `exposed_direction`.
+pub fn simulate_swab_with(organ: &TriMesh, opts: &SwabOptions, seed: u64, truth: Option<&TrueSurface>) -> Result<SimulatedSwab, VolumeError> {
     let view = Vector3::from(opts.exposed_direction);
     if !(view.norm() > 0.0) || !(opts.coverage > 0.0 && opts.coverage <= 1.0) || opts.n_points == 0 {
         return Err(VolumeError::Geometry("swab: exposed direction must be non-zero, coverage in (0, 1], points > 0".into()));
@@ -292,20 +449,54 @@ pub fn simulate_swab(organ: &TriMesh, opts: &SwabOptions, seed: u64) -> Result<S
     let patch_triangles = (0..nt).filter(|&t| in_patch(t)).count();
     let patch_area = area_within(rho);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x7377_6162);
-    let pts = organ.sample_surface(opts.n_points, in_patch, &mut rng);
     let noise = Normal::new(0.0, opts.noise_sd_mm.max(0.0)).map_err(|e| VolumeError::Geometry(e.to_string()))?;
-    let truth = ground_truth_robot_from_image(seed);
-    let points_robot = pts
-        .iter()
-        .map(|p| truth * (p + Vector3::new(noise.sample(&mut rng), noise.sample(&mut rng), noise.sample(&mut rng))))
-        .collect::<Vec<_>>();
+    let truth_pose = ground_truth_robot_from_image(seed);
+    let (pts, points_robot) = match truth {
+        None => {
+            let pts = organ.sample_surface(opts.n_points, in_patch, &mut rng);
+            let robot = pts.iter().map(|p| truth_pose * (p + Vector3::new(noise.sample(&mut rng), noise.sample(&mut rng), noise.sample(&mut rng)))).collect::<Vec<_>>();
+            (pts, robot)
+        }
+        Some(t) => {
+            let r = &t.reality;
+            if !(r.axial_noise_factor >= 0.0 && r.axial_noise_factor.is_finite() && r.tool_offset_mm.is_finite()) {
+                return Err(VolumeError::Geometry("swab: axial noise factor must be ≥ 0 and the tool offset finite".into()));
+            }
+            let axis = -view;
+            let mut pts = Vec::with_capacity(opts.n_points);
+            let mut tries = 0;
+            while pts.len() < opts.n_points {
+                tries += 1;
+                if tries > 100 * opts.n_points + 1000 {
+                    return Err(VolumeError::Geometry("swab: the true surface is not within 3 mm of the mesh's patch".into()));
+                }
+                let need = opts.n_points - pts.len();
+                for (p, tri) in organ.sample_surface_with_faces(need, in_patch, &mut rng) {
+                    if let Some(q) = project_to_boundary(t.inside, &p, &organ.unit_face_normal(tri), 3.0) {
+                        pts.push(q);
+                    }
+                }
+            }
+            let robot = pts
+                .iter()
+                .map(|p| {
+                    let on = r.deformation.map_or(*p, |d| d.apply(p));
+                    let e = Vector3::new(noise.sample(&mut rng), noise.sample(&mut rng), noise.sample(&mut rng));
+                    // Stretch the component along the tool axis.
+                    let e = e + axis * (e.dot(&axis) * (r.axial_noise_factor - 1.0));
+                    truth_pose * (on + e + axis * r.tool_offset_mm)
+                })
+                .collect::<Vec<_>>();
+            (pts, robot)
+        }
+    };
     // Guess: truth perturbed by a rotation of guess_error_deg about a random axis through the
     // swab centroid and a translation of guess_error_mm in a random direction.
     let rand_dir = |rng: &mut rand_chacha::ChaCha8Rng| Vector3::new(rng.random::<f64>() - 0.5, rng.random::<f64>() - 0.5, rng.random::<f64>() - 0.5).normalize();
     let c = crate::registration::centroid(&pts);
     let err = rigid_about(&c, &(rand_dir(&mut rng) * opts.guess_error_deg.to_radians()), &(rand_dir(&mut rng) * opts.guess_error_mm));
-    let initial_guess = err * truth.inverse();
-    Ok(SimulatedSwab { points_robot, robot_from_image: truth, initial_guess, patch_triangles, patch_area_mm2: patch_area, exposed_area_mm2: exposed_area })
+    let initial_guess = err * truth_pose.inverse();
+    Ok(SimulatedSwab { points_robot, robot_from_image: truth_pose, initial_guess, patch_triangles, patch_area_mm2: patch_area, exposed_area_mm2: exposed_area })
 }
 
 #[cfg(test)]

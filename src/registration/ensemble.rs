@@ -13,15 +13,16 @@ use std::path::Path;
 use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, Normal};
 use rayon::prelude::*;
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 
 use crate::error::{InputError, OutputError, RegistrationError};
 use crate::math::{iso_from_matrix, rigid_about, Iso3, Matrix4, Point3, Vector3};
 use crate::registration::icp::{icp_batch, IcpOptions};
 use crate::registration::target::Target;
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
+/// What the ensemble draws for each member, resolved for one swab (the configuration is
+/// [`crate::config::EnsembleConfig`]; σ is the value the pipeline settled on).
+#[derive(Debug, Clone, PartialEq)]
 pub struct EnsembleOptions {
     /// Nr, the number of registrations.
     pub n_registrations: usize,
@@ -36,6 +37,14 @@ pub struct EnsembleOptions {
     /// A member is a wrong fit when its RMSE exceeds this factor times the expected RMSE
     /// √(nominal² + σ²).
     pub wrong_fit_factor: f64,
+    /// σ (mm, per axis) of a constant tool-tip offset drawn for each member and added to all
+    /// its points (a tool-tip calibration error the swab cannot show).
+    pub tool_offset_sd_mm: f64,
+    /// σ (mm) of a segmentation boundary offset drawn for each member: all its points move by
+    /// it along the surface normals (the surface segmented too large or too small).
+    pub segmentation_offset_sd_mm: f64,
+    /// Unit surface normals at the swab points (needed when `segmentation_offset_sd_mm` > 0).
+    pub surface_normals: Vec<Vector3>,
 }
 
 impl Default for EnsembleOptions {
@@ -47,6 +56,9 @@ impl Default for EnsembleOptions {
             perturb_rotation_deg: [5.0; 3],
             perturb_translation_mm: [5.0; 3],
             wrong_fit_factor: 1.5,
+            tool_offset_sd_mm: 0.0,
+            segmentation_offset_sd_mm: 0.0,
+            surface_normals: Vec::new(),
         }
     }
 }
@@ -84,15 +96,34 @@ pub fn member_start(i: usize, swab_image: &[Point3], center: &Point3, opts: &Ens
     let noise = Normal::new(0.0, opts.noise_sd_mm.max(0.0)).map_err(|_| RegistrationError::Diverged)?;
     let n = swab_image.len();
     let mut pts = Vec::with_capacity(n);
+    let mut sources = Vec::with_capacity(n);
     for j in 0..n {
-        let src = if opts.bootstrap { swab_image[rng.random_range(0..n)] } else { swab_image[j] };
+        let k = if opts.bootstrap { rng.random_range(0..n) } else { j };
         let e = Vector3::new(noise.sample(&mut rng), noise.sample(&mut rng), noise.sample(&mut rng));
-        pts.push(src + e);
+        pts.push(swab_image[k] + e);
+        sources.push(k);
     }
     let mut params = [0.0; 6];
     for a in 0..3 {
         params[a] = opts.perturb_rotation_deg[a] * (2.0 * rng.random::<f64>() - 1.0);
         params[a + 3] = opts.perturb_translation_mm[a] * (2.0 * rng.random::<f64>() - 1.0);
+    }
+    // Error sources beyond the noise, drawn after everything else (a member without them is
+    // the same draw as before they existed).
+    if opts.tool_offset_sd_mm > 0.0 {
+        let d = Normal::new(0.0, opts.tool_offset_sd_mm).map_err(|_| RegistrationError::Diverged)?;
+        let o = Vector3::new(d.sample(&mut rng), d.sample(&mut rng), d.sample(&mut rng));
+        pts.iter_mut().for_each(|q| *q += o);
+    }
+    if opts.segmentation_offset_sd_mm > 0.0 {
+        if opts.surface_normals.len() != n {
+            return Err(RegistrationError::Invalid(format!("{} surface normals for {n} swab points", opts.surface_normals.len())));
+        }
+        let delta = Normal::new(0.0, opts.segmentation_offset_sd_mm).map_err(|_| RegistrationError::Diverged)?.sample(&mut rng);
+        // Bootstrap draws a point's source from the swab; its normal follows it.
+        for (q, nrm) in pts.iter_mut().zip(sources.iter().map(|&j| opts.surface_normals[j])) {
+            *q += nrm * delta;
+        }
     }
     let rv = Vector3::new(params[0], params[1], params[2]).map(f64::to_radians);
     let p = rigid_about(center, &rv, &Vector3::new(params[3], params[4], params[5]));

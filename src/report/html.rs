@@ -73,6 +73,16 @@ pub fn write(path: &Path, p: &PageInputs) -> Result<(), OutputError> {
         ("ICP metric", r.metric.to_string()),
         ("swab points / target points", format!("{} / {}", r.swab_points, r.target_points)),
         ("nominal RMSE (mm)", f(r.nominal_rmse_mm, 3)),
+        (
+            "swab noise σ used by the ensemble (mm): estimated from the residuals, RMSE·√(N/(N − 6)); configured",
+            format!(
+                "{} ({}): {}; {}",
+                f(r.noise.used_mm, 3),
+                if r.noise.from_residuals { "the estimate" } else { "the configured value" },
+                f(r.noise.estimated_mm, 3),
+                r.noise.configured_mm.map_or("none (auto)".to_string(), |c| format!("{c}"))
+            ),
+        ),
         ("nominal ICP iterations, converged", format!("{}, {}", r.nominal_iterations, if r.nominal_converged { "yes" } else { "NO" })),
         ("starts tried (winner)", format!("{} ({})", r.starts_tried, r.best_start)),
         ("ensemble members (converged, wrong fits)", format!("{} ({}, {}{})", r.members, r.members_converged, r.wrong_fits, if r.wrong_fits_excluded { ", excluded" } else { "" })),
@@ -109,7 +119,7 @@ pub fn write(path: &Path, p: &PageInputs) -> Result<(), OutputError> {
     let metric_rows: Vec<Row> = vec![
         ("margin volume (cm³)", Box::new(|m| f(m.margin_volume_cm3, 3))),
         ("final positive-margin probability (members hitting / Nr)", Box::new(|m| format!("{} ({} / {})", f(m.risk, 4), m.hits, m.members))),
-        ("Wilson 95 % upper bound of that probability", Box::new(|m| f(m.risk_upper_95, 4))),
+        ("one-sided 95 % upper bound of that probability (Clopper–Pearson)", Box::new(|m| f(m.risk_upper_95, 4))),
         ("final-shell Mahalanobis distance: mean ± std", Box::new(|m| format!("{} ± {}", f(m.shell_mahalanobis_mean, 2), f(m.shell_mahalanobis_std, 2)))),
         ("kidney tissue in margin (cm³)", Box::new(|m| f(m.kidney_in_margin_cm3, 3))),
         ("thickness min / mean / max (mm)", Box::new(|m| format!("{} / {} / {}", f(m.thickness_min_mm, 2), f(m.thickness_mean_mm, 2), f(m.thickness_max_mm, 2)))),

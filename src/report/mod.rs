@@ -200,6 +200,17 @@ pub const MAX_VARIANCE_MISSED: f64 = 0.05;
 /// Notes a reader of the report must see.
 pub fn notes(reg: &RegistrationSummary, config: &Config) -> Vec<String> {
     let mut n = Vec::new();
+    let noise = &reg.noise;
+    if let (true, Some(c)) = (noise.disagrees(), noise.configured_mm) {
+        n.push(format!(
+            "the configured swab noise σ = {c} mm and the σ estimated from the nominal registration's residuals, {:.2} mm, differ by {:.0} % (more than {:.0} %): the ensemble used {:.2} mm{}.",
+            noise.estimated_mm,
+            100.0 * (noise.estimated_mm - c).abs() / c,
+            100.0 * crate::config::NOISE_DISAGREEMENT,
+            noise.used_mm,
+            if noise.from_residuals { " (the estimate; the configured value is a floor)" } else if noise.estimated_mm > c { ": the residuals show more error than the model was told; the risk is then understated unless the rest is an error source the ensemble models" } else { "" }
+        ));
+    }
     if reg.r2_error_on_perturbation > 0.5 {
         n.push(format!(
             "R² of the registration error on the starting perturbation is {:.2}: the ensemble spread mostly reflects where ICP stopped from each start (non-convergence), not registration uncertainty; tighten ICP convergence or reduce the perturbation.",
@@ -261,7 +272,7 @@ pub fn comparison_table(ms: &[MarginMetrics], alpha: f64) -> String {
     row(&mut s, "margin volume (cm³)", &|m| format!("{:.2}", m.margin_volume_cm3));
     row(&mut s, "kidney tissue in margin (cm³)", &|m| format!("{:.2}", m.kidney_in_margin_cm3));
     row(&mut s, &format!("positive-margin risk (α = {alpha})"), &|m| format!("{:.4}", m.risk));
-    row(&mut s, "  Wilson 95 % upper bound", &|m| format!("{:.4}", m.risk_upper_95));
+    row(&mut s, "  one-sided 95 % upper bound", &|m| format!("{:.4}", m.risk_upper_95));
     row(&mut s, "final-shell Mahalanobis distance, mean", &|m| format!("{:.2}", m.shell_mahalanobis_mean));
     row(&mut s, "final-shell Mahalanobis distance, std", &|m| format!("{:.2}", m.shell_mahalanobis_std));
     row(&mut s, "thickness min / mean / max (mm)", &|m| format!("{:.1}/{:.1}/{:.1}", m.thickness_min_mm, m.thickness_mean_mm, m.thickness_max_mm));
@@ -514,7 +525,30 @@ mod tests {
             error_rms_at_tumor_mm: 0.3,
             true_error_at_tumor_mm: None,
             grid_calibration,
+            noise: Config::default().ensemble.noise(1.0, 553),
         }
+    }
+
+    #[test]
+    fn a_configured_sigma_far_from_the_estimate_is_reported() {
+        let mut c = Config::default();
+        let mut reg = summary(None);
+        // σ from the residuals, nothing configured: no note.
+        assert!(!notes(&reg, &c).iter().any(|n| n.contains("swab noise")));
+        // Configured 0.5 mm, the residuals say 1.005 mm: the estimate is used, and said so.
+        c.ensemble.noise_sd_mm = crate::config::NoiseSd::Mm(0.5);
+        reg.noise = c.ensemble.noise(1.0, 553);
+        let n = notes(&reg, &c).join("\n");
+        assert!(n.contains("σ = 0.5 mm") && n.contains("1.01 mm") && n.contains("101 %") && n.contains("the estimate"), "{n}");
+        // Used as given: the note says the risk is understated.
+        c.ensemble.noise_sd_from_residuals = false;
+        reg.noise = c.ensemble.noise(1.0, 553);
+        assert_eq!(reg.noise.used_mm, 0.5);
+        assert!(notes(&reg, &c).join("\n").contains("understated"));
+        // Within 25 %: no note.
+        c.ensemble.noise_sd_mm = crate::config::NoiseSd::Mm(0.9);
+        reg.noise = c.ensemble.noise(1.0, 553);
+        assert!(!notes(&reg, &c).iter().any(|n| n.contains("swab noise")));
     }
 
     /// The notes tell the exact ensemble, the raw grid, the calibrated grid (and warn when

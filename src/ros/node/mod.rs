@@ -164,7 +164,17 @@ pub fn compute(base: &PlanBase, job: Job, progress: Arc<AtomicU64>) -> Result<Co
     Ok(ComputeOutputs {
         response: ComputeMarginResponse {
             success: true,
-            message: response_message(&format!("{} margin: risk {:.4} (alpha {alpha}) from {} swab points, Nr {nr}", first_metrics.method, first_metrics.risk, swab_copy.len()), &crate::report::notes(&result.registration, &config)),
+            message: response_message(
+                &format!(
+                    "{} margin: risk {:.4} (alpha {alpha}) from {} swab points, Nr {nr}, swab noise sigma {:.2} mm ({})",
+                    first_metrics.method,
+                    first_metrics.risk,
+                    swab_copy.len(),
+                    result.registration.noise.used_mm,
+                    if result.registration.noise.from_residuals { "estimated from the residuals" } else { "configured" }
+                ),
+                &crate::report::notes(&result.registration, &config),
+            ),
             overall_risk: first_metrics.risk,
             overall_risk_upper: first_metrics.risk_upper_95,
             margin_volume_cm3: first_metrics.margin_volume_cm3,
