@@ -16,7 +16,7 @@ use serde::Serialize;
 
 use crate::config::{Config, Methods, NoiseEstimate};
 use crate::error::{MarginError, Result, VolumeError};
-use crate::margin::grow::{grow, GrowResult, Method};
+use crate::margin::grow::{grow_with, GrowCache, GrowResult, Method};
 use crate::margin::{RiskModel, Roi};
 use crate::math::{Iso3, Point3};
 use crate::mesh::{extract_surface, TriMesh};
@@ -119,7 +119,7 @@ impl Case {
                 if t.geometry == kidney.geometry {
                     t
                 } else {
-                    crate::volume::resample::resample_nearest(&t, &kidney.geometry)
+                    crate::volume::resample::resample_covering(&t, &kidney.geometry)
                 }
             }
         };
@@ -398,12 +398,14 @@ impl Plan {
             Methods::Both => &[Method::Variable, Method::Uniform],
         };
         let opts = self.config.margin.grow_options();
+        // Both margins share what is a property of a voxel under this ensemble.
+        let cache = GrowCache::new(&roi, &opts);
         let mut margins = Vec::new();
         for &m in methods {
             let t = Instant::now();
             progress.phase(&format!("{m} margin"), 0);
             let cb = |r: f64| progress.growth(m, r);
-            margins.push(grow(&roi, &model, m, &opts, Some(&cb))?);
+            margins.push(grow_with(&roi, &model, m, &opts, Some(&cb), &cache)?);
             progress.done();
             timings.growth_s.push((m, t.elapsed().as_secs_f64()));
         }

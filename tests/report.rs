@@ -105,35 +105,82 @@ fn report_html_is_self_contained_and_renders_its_figures_offline_in_chromium() {
     assert!(bare * 20 < rendered, "without figures {bare}, with {rendered}");
 }
 
+/// `safemargin validate ARGS --json` into a temporary directory: its exit code and summary.
+fn validate(dir: &Path, name: &str, args: &[&str]) -> (i32, Value) {
+    let out = dir.join(name);
+    let o = bin().arg("validate").args(args).args(["--json", "--out"]).arg(&out).output().unwrap();
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    let j: Value = serde_json::from_slice(&o.stdout).unwrap_or_else(|e| panic!("validate {args:?}: {e}; stderr {stderr}"));
+    (o.status.code().unwrap_or(-1), j)
+}
+
+fn refuted_rows(j: &Value, method: &str) -> usize {
+    j["calibration"].as_array().unwrap().iter().filter(|c| c["method"] == method && c["consistent"] == false).count()
+}
+
 #[test]
-fn validate_keeps_the_promise_for_the_default_configuration() {
+fn validate_keeps_the_promise_nominally_and_refutes_a_misstated_model() {
     let dir = tempfile::tempdir().unwrap();
-    let out = dir.path().join("val");
-    let j: Value = serde_json::from_str(&ok(bin().args(["validate", "--quick", "--surgeries", "24", "--registrations", "500", "--alphas", "0.1,0.05", "--out-of-sample", "2", "--json", "--out"]).arg(&out))).unwrap();
+    let quick = ["--surgeries", "8", "--registrations", "400", "--alphas", "0.1,0.05", "--out-of-sample", "0"];
+    // Nominal, told half the swab noise (σ from the residuals, --sigma a floor): kept, exit 0,
+    // the files written.
+    let nominal = ["--surgeries", "8", "--registrations", "400", "--alphas", "0.1,0.05", "--out-of-sample", "1", "--sigma", "0.5"];
+    let (code, j) = validate(dir.path(), "nominal", &nominal);
+    assert_eq!(code, 0, "{j}");
+    assert_eq!(j["scenario"]["name"], "nominal");
+    assert_eq!(j["kept"], true, "{}", j["calibration"]);
+    assert!(j["mean_sigma_used_mm"].as_f64().unwrap() > 0.9, "σ from the residuals: {j}");
     let cal = j["calibration"].as_array().unwrap();
     assert_eq!(cal.len(), 4, "2 methods × 2 α");
     for c in cal {
         let (alpha, lo, hi, rate) = (c["alpha"].as_f64().unwrap(), c["ci_low"].as_f64().unwrap(), c["ci_high"].as_f64().unwrap(), c["rate"].as_f64().unwrap());
-        assert_eq!(c["surgeries"].as_u64(), Some(24));
-        assert!(lo <= rate && rate <= hi);
-        // The promise: the achieved positive-margin rate is not significantly above α.
-        assert!(lo <= alpha, "{}: α {alpha}, rate {rate} with 95 % CI [{lo}, {hi}]", c["method"]);
+        assert_eq!(c["surgeries"].as_u64(), Some(8));
+        assert!(lo <= rate && rate <= hi && lo <= alpha, "{c}");
     }
-    // The ensemble's error model against the truth: a finite, positive ratio.
-    let ratio = j["error_ratio"].as_f64().unwrap();
-    assert!(ratio > 0.0 && ratio.is_finite());
+    // The ensemble against the truth: RMS against RMS, at the centre and the boundary.
+    for at in ["error_ratio_centre", "error_ratio_boundary"] {
+        let r = &j[at];
+        assert!(r["ratio"].as_f64().unwrap() > 0.2 && r["ratio"].as_f64().unwrap() < 2.0, "{at}: {r}");
+    }
+    let out = dir.path().join("nominal");
     let csv = std::fs::read_to_string(out.join("calibration.csv")).unwrap();
-    assert!(csv.starts_with("method,alpha,surgeries,positives,rate,ci_low,ci_high,mean_volume_cm3,consistent\n"));
+    assert!(csv.starts_with("scenario,method,alpha,surgeries,positives,rate,ci_low,ci_high,mean_volume_cm3,consistent\n"));
     assert_eq!(csv.lines().count(), 5);
-    assert_eq!(std::fs::read_to_string(out.join("surgeries.csv")).unwrap().lines().count(), 1 + 24 * 4);
+    assert_eq!(std::fs::read_to_string(out.join("surgeries.csv")).unwrap().lines().count(), 1 + 8 * 4);
     assert!(std::fs::metadata(out.join("calibration.png")).unwrap().len() > 10_000);
     assert_eq!(j["out_of_sample"].as_array().unwrap().len(), 4);
+    // An existing output directory named explicitly needs --overwrite.
+    let again = bin().args(["validate", "--surgeries", "1", "--registrations", "400", "--alphas", "0.1", "--out"]).arg(&out).output().unwrap();
+    assert!(!again.status.success() && String::from_utf8_lossy(&again.stderr).contains("exists"), "{}", String::from_utf8_lossy(&again.stderr));
+
+    // Twice the swab noise, the ensemble told a fifth of it as given: the model is misstated,
+    // the run refutes the promise it was asked to keep, and exits 3.
+    let mut misstated = quick.to_vec();
+    misstated.extend(["--scenario", "noise-2x", "--sigma", "0.2", "--sigma-as-given"]);
+    let (code, j) = validate(dir.path(), "misstated", &misstated);
+    assert!(refuted_rows(&j, "variable") > 0, "{}", j["calibration"]);
+    assert_eq!((code, j["failed"].as_bool()), (3, Some(true)));
+    assert!(j["error_ratio_centre"]["ratio"].as_f64().unwrap() > 1.5, "{}", j["error_ratio_centre"]);
+
+    // A scenario expected to break (a 1 mm tool-tip offset the model does not know) is
+    // refuted, and exits 0 (it was not asked to hold); with the error source in the model,
+    // it holds.
+    let mut offset = quick.to_vec();
+    offset.extend(["--scenario", "tool-offset-1mm"]);
+    let (code, j) = validate(dir.path(), "offset", &offset);
+    assert_eq!(code, 0);
+    assert!(refuted_rows(&j, "variable") == 2 && j["kept"] == false, "{}", j["calibration"]);
+    let last = offset.len() - 1;
+    offset[last] = "tool-offset-1mm-modelled";
+    let (code, j) = validate(dir.path(), "offset-modelled", &offset);
+    assert_eq!((code, j["kept"].as_bool()), (0, Some(true)), "{}", j["calibration"]);
 
     // The evidence goes into a planning report on request.
     let run = dir.path().join("run");
     ok(bin().args(["demo", "--nr", "200", "--alpha", "0.1", "--quiet", "--out"]).arg(&run).arg("--calibration").arg(out.join("validate.json")));
     let html = std::fs::read_to_string(run.join("report.html")).unwrap();
-    assert!(html.contains("24 simulated surgeries"), "calibration evidence missing from report.html");
+    assert!(html.contains("8 simulated surgeries, scenario 'nominal'"), "calibration evidence missing from report.html");
     let e = String::from_utf8(bin().args(["demo", "--nr", "200", "--alpha", "0.1", "--quiet", "--calibration", "/nonexistent/validate.json", "--out"]).arg(dir.path().join("x")).output().unwrap().stderr).unwrap();
     assert!(e.contains("report.calibration"), "{e}");
 }

@@ -129,14 +129,23 @@ enum Command {
         #[command(subcommand)]
         command: BagCommand,
     },
-    /// Does the margin keep its promise? Simulated surgeries with ground truth on the
-    /// built-in phantom: calibration (requested α vs achieved positive-margin rate), the
-    /// ensemble's error model against the true error, and out-of-sample risk.
+    /// Does the margin keep its promise, and where does it break? Simulated surgeries with a
+    /// truth independent of the model (swab of the true surface, tumor at its own
+    /// resolution, judged against the displayed cut surface) in one scenario: positive-margin
+    /// rate per α with its 95 % interval, the ensemble's error against the true error, and
+    /// out-of-sample risk. Exits 3 when a scenario expected to keep the promise is refuted.
     Validate {
         /// Output directory (calibration.csv, calibration.png, surgeries.csv,
-        /// registrations.csv, validate.json).
-        #[arg(long, default_value = "safemargin-validate")]
-        out: PathBuf,
+        /// registrations.csv, validate.json); default `safemargin-validate`, replaced on each
+        /// run; an explicit --out that exists needs --overwrite.
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// The scenario (see --list-scenarios).
+        #[arg(long, default_value = "nominal")]
+        scenario: String,
+        /// List the scenarios and exit.
+        #[arg(long)]
+        list_scenarios: bool,
         /// Reduced run: 40 surgeries (instead of 200), Nr 2000, α ∈ {0.1, 0.05, 0.01}.
         #[arg(long)]
         quick: bool,
@@ -152,10 +161,10 @@ enum Command {
         /// Fresh ensembles for the out-of-sample check (default 10, quick 3).
         #[arg(long)]
         out_of_sample: Option<usize>,
-        /// Swab points per surgery.
+        /// Swab points per surgery (default 553).
         #[arg(long)]
         swab_points: Option<usize>,
-        /// Fraction of the exposed surface the swab covers.
+        /// Fraction of the exposed surface the swab covers (default 0.5).
         #[arg(long)]
         coverage: Option<f64>,
         #[command(flatten)]
@@ -631,20 +640,35 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
             Ok(())
         }
-        Command::Validate { out, quick, surgeries, registrations, alphas, out_of_sample, swab_points, coverage, common } => {
+        Command::Validate { out, scenario, list_scenarios, quick, surgeries, registrations, alphas, out_of_sample, swab_points, coverage, common } => {
+            if list_scenarios {
+                for sc in safemargin::validate::scenarios() {
+                    println!("{:28} {} {}", sc.name, if sc.expect_kept { "[kept]  " } else { "[breaks]" }, sc.description);
+                }
+                return Ok(());
+            }
             init_logging(common.json || common.quiet);
             let config = common.config()?;
             let mut o = if quick { safemargin::validate::ValidateOptions::quick() } else { safemargin::validate::ValidateOptions::full() };
+            o.scenario = scenario;
             o.surgeries = surgeries.unwrap_or(o.surgeries);
             o.n_registrations = registrations.unwrap_or(o.n_registrations);
             o.alphas = alphas.unwrap_or(o.alphas);
             o.out_of_sample = out_of_sample.unwrap_or(o.out_of_sample);
             o.swab.n_points = swab_points.unwrap_or(o.swab.n_points);
             o.swab.coverage = coverage.unwrap_or(o.swab.coverage);
+            let (out, overwrite) = match out {
+                Some(o) => (o, common.overwrite),
+                None => (PathBuf::from("safemargin-validate"), true),
+            };
+            // Refuse an existing directory before the expensive part.
+            drop(safemargin::report::OutputDir::create(&out, overwrite)?);
             let bar = if common.quiet || common.json { indicatif::ProgressBar::hidden() } else { indicatif::ProgressBar::new(o.surgeries as u64) };
             let r = safemargin::validate::run(&config, &o, &|done, _| bar.set_position(done as u64))?;
             bar.finish_and_clear();
-            safemargin::validate::write(&out, &r)?;
+            let dir = safemargin::report::OutputDir::create(&out, overwrite)?;
+            safemargin::validate::write(&dir, &r)?;
+            let out = dir.commit()?;
             if common.json {
                 let mut v = serde_json::to_value(&r)?;
                 if let Some(m) = v.as_object_mut() {
@@ -653,9 +677,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 }
                 println!("{}", serde_json::to_string_pretty(&v)?);
             } else {
-                println!("{} simulated surgeries on the built-in phantom, Nr {} per surgery, {} ICP, {:.0} s", o.surgeries, o.n_registrations, r.metric, r.seconds);
-                println!("ensemble vs truth at the tumor centre: true error {:.2} mm mean, ensemble RMS {:.2} mm; truth d² mean {:.2} (3 if calibrated) → the true error is {:.2}× what the ensemble states",
-                    r.mean_true_error_at_tumor_mm, r.mean_ensemble_rms_at_tumor_mm, r.mean_truth_d2_at_tumor, r.error_ratio);
+                let sc = &r.scenario;
+                println!("scenario {}: {} ({})", sc.name, sc.description, if sc.expect_kept { "expected to keep the promise" } else { "expected to break it" });
+                println!("{} simulated surgeries, Nr {} per surgery, {} ICP, swab noise σ used {:.2} mm on average (estimated {:.2} mm), {:.0} s", o.surgeries, o.n_registrations, r.metric, r.mean_sigma_used_mm, r.mean_sigma_estimated_mm, r.seconds);
+                for (at, e) in [("centre", r.error_ratio_centre), ("boundary", r.error_ratio_boundary)] {
+                    println!("true error vs the ensemble at the tumor {at}: {:.3} mm RMS vs {:.3} mm RMS → {:.2}× what the ensemble states", e.true_rms_mm, e.ensemble_rms_mm, e.ratio);
+                }
                 println!("{:9} {:>7} {:>10} {:>8} {:>17} {:>9}  promise", "method", "α", "positives", "rate", "95 % CI", "cm³");
                 for c in &r.calibration {
                     println!("{:9} {:>7} {:>4} / {:<4} {:>8.4} [{:.4}, {:.4}] {:>9.2}  {}", c.method.to_string(), c.alpha, c.positives, c.surgeries, c.rate, c.ci_low, c.ci_high, c.mean_volume_cm3, if c.consistent { "kept" } else { "REFUTED" });
@@ -664,6 +691,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     println!("out of sample ({} fresh ensembles): {} α {} → mean risk {:.4}, max {:.4}, {} exceed α", x.ensembles, x.method, x.alpha, x.mean_risk, x.max_risk, x.exceeding);
                 }
                 println!("wrote {}", out.display());
+            }
+            if r.failed {
+                eprintln!("error: scenario {} was expected to keep the promise and a row is refuted (its 95 % interval lies above α)", r.scenario.name);
+                return Err(anyhow::Error::new(Refuted));
             }
             Ok(())
         }
@@ -701,10 +732,23 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     }
 }
 
+/// `validate` ran and the promise was refuted where it should hold (exit code 3).
+#[derive(Debug)]
+struct Refuted;
+
+impl std::fmt::Display for Refuted {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("the promise was refuted")
+    }
+}
+
+impl std::error::Error for Refuted {}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
+        Err(e) if e.is::<Refuted>() => ExitCode::from(3),
         Err(e) => {
             eprintln!("error: {e}");
             for cause in e.chain().skip(1) {

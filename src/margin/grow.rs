@@ -4,7 +4,7 @@
 //! voxel) of the shell, ranked by point risk (II-D; variable margin) or by Euclidean distance
 //! (uniform margin), into the margin and update the shell incrementally.
 
-use std::sync::atomic::{AtomicU32, Ordering};
+use std::sync::atomic::{AtomicU64, AtomicU8, Ordering};
 use std::time::Instant;
 
 use rayon::prelude::*;
@@ -215,6 +215,43 @@ struct Entry {
 /// the voxels added since; only members whose hit voxel moved into the margin rescan the
 /// whole shell (sorted by distance to the tumor, stopping at the member's reach).
 pub fn grow(roi: &Roi, model: &RiskModel, method: Method, opts: &GrowOptions, progress: Option<&(dyn Fn(f64) + Sync)>) -> Result<GrowResult, MarginError> {
+    grow_with(roi, model, method, opts, progress, &GrowCache::new(roi, opts))
+}
+
+const UNKNOWN: u8 = 0;
+const AT_RISK: u8 = 1;
+const NOT_AT_RISK: u8 = 2;
+
+/// What growths on one working grid under one ensemble share: whether each voxel is at risk
+/// ([`TransferBase::AtRisk`]: it lands inside the tumor under one of the first
+/// [`AT_RISK_SAMPLE`] members) and its variable ranking key. Both are properties of the voxel,
+/// the ensemble, the nearest rule and the criterion alone, so margins grown for several α or
+/// both methods compute each once. Use a cache with one model only.
+pub struct GrowCache {
+    at_risk: Vec<AtomicU8>,
+    /// f64 bits of the squared Mahalanobis key; NaN bits: not yet known.
+    keys: Vec<AtomicU64>,
+    rule: NearestRule,
+    criterion: Criterion,
+}
+
+impl GrowCache {
+    pub fn new(roi: &Roi, opts: &GrowOptions) -> Self {
+        let n = roi.tumor.len();
+        Self {
+            at_risk: (0..n).map(|_| AtomicU8::new(UNKNOWN)).collect(),
+            keys: (0..n).map(|_| AtomicU64::new(f64::NAN.to_bits())).collect(),
+            rule: opts.nearest_rule,
+            criterion: opts.criterion,
+        }
+    }
+}
+
+/// [`grow`] with a cache shared with other growths under the same model.
+pub fn grow_with(roi: &Roi, model: &RiskModel, method: Method, opts: &GrowOptions, progress: Option<&(dyn Fn(f64) + Sync)>, cache: &GrowCache) -> Result<GrowResult, MarginError> {
+    if cache.rule != opts.nearest_rule || cache.criterion != opts.criterion || cache.keys.len() != roi.tumor.len() {
+        return Err(MarginError::Invalid("a growth cache was made for another rule, criterion or grid".into()));
+    }
     super::validate_alpha(opts.alpha)?;
     if model.is_empty() {
         return Err(MarginError::Invalid("the ensemble has no members".into()));
@@ -231,35 +268,51 @@ pub fn grow(roi: &Roi, model: &RiskModel, method: Method, opts: &GrowOptions, pr
     let slack = test.slack;
     let grow_mm = roi.footprint_growth(opts.criterion);
     let key_of = |idx: u32| match method {
-        Method::Variable => roi.mahalanobis_d2(model, idx as usize, opts.nearest_rule, grow_mm),
+        Method::Variable => {
+            let slot = &cache.keys[idx as usize];
+            let known = f64::from_bits(slot.load(Ordering::Relaxed));
+            if known.is_nan() {
+                let k = roi.mahalanobis_d2(model, idx as usize, opts.nearest_rule, grow_mm);
+                slot.store(k.to_bits(), Ordering::Relaxed);
+                k
+            } else {
+                known
+            }
+        }
         Method::Uniform => roi.dist_mm[idx as usize],
     };
-    // Ranking keys, and whether each voxel lands inside the tumor under one of the first
-    // AT_RISK_SAMPLE members (a property of the voxel alone, computed once).
-    // risk_stamp[v] == call: v lands inside under one of the sampled members (no clearing
-    // between calls).
-    let risk_stamp: Vec<AtomicU32> = (0..roi.tumor.len()).map(|_| AtomicU32::new(0)).collect();
-    let mut call = 0u32;
     // Seconds spent on the at-risk sample, the ranking keys, the members' scans, the shell's
     // upkeep (logged at debug level).
     let mut spent = [0.0f64; 4];
-    let mut entries_of = |voxels: &[u32], bricks: &Bricks, bounds: &[f64], spent: &mut [f64; 4]| -> Vec<Entry> {
-        call += 1;
+    // Ranking keys and whether each voxel is at risk, for voxels the cache does not know.
+    let entries_of = |voxels: &[u32], bricks: &Bricks, bounds: &[f64], spent: &mut [f64; 4]| -> Vec<Entry> {
         let t = Instant::now();
         if need_at_risk {
-            // A voxel another member already put at risk needs no test (the set is the same
-            // whatever the order).
-            let known = |v: u32| risk_stamp[v as usize].load(Ordering::Relaxed) == call;
-            (0..n.min(AT_RISK_SAMPLE)).into_par_iter().for_each(|i| {
-                for v in test.hits_except(bricks, i, bounds[i] + slack, known) {
-                    risk_stamp[v as usize].store(call, Ordering::Relaxed);
+            let unknown: Vec<u32> = voxels.iter().copied().filter(|&v| cache.at_risk[v as usize].load(Ordering::Relaxed) == UNKNOWN).collect();
+            if !unknown.is_empty() {
+                let own;
+                let search = if unknown.len() == voxels.len() {
+                    bricks
+                } else {
+                    own = bricks_of(roi, &unknown);
+                    &own
+                };
+                // A voxel another member already put at risk needs no test (the set is the
+                // same whatever the order).
+                let known = |v: u32| cache.at_risk[v as usize].load(Ordering::Relaxed) == AT_RISK;
+                (0..n.min(AT_RISK_SAMPLE)).into_par_iter().for_each(|i| {
+                    for v in test.hits_except(search, i, bounds[i] + slack, known) {
+                        cache.at_risk[v as usize].store(AT_RISK, Ordering::Relaxed);
+                    }
+                });
+                for &v in &unknown {
+                    let _ = cache.at_risk[v as usize].compare_exchange(UNKNOWN, NOT_AT_RISK, Ordering::Relaxed, Ordering::Relaxed);
                 }
-            });
+            }
         }
         spent[0] += t.elapsed().as_secs_f64();
         let t = Instant::now();
-        let stamp = &risk_stamp;
-        let mut e: Vec<Entry> = voxels.par_iter().map(|&idx| Entry { key: key_of(idx), idx, at_risk: stamp[idx as usize].load(Ordering::Relaxed) == call }).collect();
+        let mut e: Vec<Entry> = voxels.par_iter().map(|&idx| Entry { key: key_of(idx), idx, at_risk: cache.at_risk[idx as usize].load(Ordering::Relaxed) == AT_RISK }).collect();
         sort_entries(&mut e);
         spent[1] += t.elapsed().as_secs_f64();
         e

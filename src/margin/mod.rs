@@ -13,7 +13,7 @@ use kiddo::{ImmutableKdTree, SquaredEuclidean};
 
 use crate::error::{MarginError, VolumeError};
 use crate::math::{Matrix3, Point3, Vector3};
-use crate::volume::resample::{grid_covering, resample_nearest, world_bbox};
+use crate::volume::resample::{grid_covering, resample_covering, resample_nearest, world_bbox};
 use crate::volume::{Geometry, Mask};
 pub use grow::{grow, GrowOptions, GrowResult, IterationLog, Method};
 pub use risk::{Criterion, NearestRule, RiskModel};
@@ -55,13 +55,16 @@ pub struct Roi {
 }
 
 impl Roi {
-    /// Resample `tumor` (and `kidney`) onto an isotropic grid of `spacing_mm` covering the
-    /// tumor plus `padding_mm` on every side.
+    /// Resample `tumor` (covering: every working voxel its voxels overlap) and `kidney`
+    /// (nearest neighbour) onto an isotropic grid of `spacing_mm` covering the tumor plus
+    /// `padding_mm` on every side.
     pub fn new(tumor: &Mask, kidney: Option<&Mask>, spacing_mm: f64, padding_mm: f64) -> Result<Self, VolumeError> {
         let (lo, hi) = world_bbox(tumor).ok_or_else(|| VolumeError::Geometry("tumor mask is empty".into()))?;
         let pad = Vector3::repeat(padding_mm);
         let g = grid_covering(lo - pad, hi + pad, spacing_mm)?;
-        let t = resample_nearest(tumor, &g);
+        // The tumor whole: every working voxel its segmented cubes overlap (nearest-neighbour
+        // resampling would move its boundary by up to half a voxel, inward too).
+        let t = resample_covering(tumor, &g);
         if t.count() == 0 {
             return Err(VolumeError::Geometry(format!("tumor vanished when resampled to {spacing_mm} mm")));
         }

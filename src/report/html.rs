@@ -142,8 +142,8 @@ pub fn write(path: &Path, p: &PageInputs) -> Result<(), OutputError> {
     }
     match p.calibration {
         Some(c) => {
-            h += &format!("<h2>Calibration evidence</h2><p>{} simulated surgeries on the built-in phantom (Nr {} each): the true error at the tumor is {}× what the ensemble states (mean truth d² {} against 3).</p><table><tr><th>method</th><th>α</th><th>positives</th><th>rate</th><th>95 % CI</th></tr>\n",
-                c.options.surgeries, c.options.n_registrations, f(c.error_ratio, 2), f(c.mean_truth_d2_at_tumor, 2));
+            h += &format!("<h2>Calibration evidence</h2><p>{} simulated surgeries, scenario '{}' ({}; Nr {} each): the true error of the nominal registration, RMS over the surgeries, is {}× the ensemble's RMS at the tumor centre and {}× at its boundary (mean truth d² {} against 3).</p><table><tr><th>method</th><th>α</th><th>positives</th><th>rate</th><th>95 % CI</th></tr>\n",
+                c.options.surgeries, escape(&c.scenario.name), escape(&c.scenario.description), c.options.n_registrations, f(c.error_ratio_centre.ratio, 2), f(c.error_ratio_boundary.ratio, 2), f(c.mean_truth_d2_centre, 2));
             for row in &c.calibration {
                 h += &format!("<tr><td>{}</td><td>{}</td><td>{} / {}</td><td>{}</td><td>[{}, {}]</td></tr>\n", row.method, row.alpha, row.positives, row.surgeries, f(row.rate, 4), f(row.ci_low, 4), f(row.ci_high, 4));
             }

@@ -56,6 +56,65 @@ fn index_map(src: &Geometry, dst: &Geometry) -> Matrix4 {
     src.world_from_index.try_inverse().unwrap_or_else(Matrix4::identity) * dst.world_from_index
 }
 
+/// Resampling that keeps a structure whole: a voxel of `dst` is set when its cube overlaps
+/// (with positive volume) the cube of a set voxel of `src`, so the union of `dst`'s set cubes
+/// contains every point of `src`'s. For the tumor: the working grid never claims a point of
+/// the segmented tumor as tissue outside it (nearest-neighbour resampling moves the boundary
+/// by up to half a voxel either way, which the physical criterion would then miss). The
+/// overlap of the two cubes is decided exactly by the separating-axis theorem in `dst`'s
+/// index space (a source cube there is a parallelepiped).
+pub fn resample_covering(src: &Mask, dst: &Geometry) -> Mask {
+    // Source index → destination index: p ↦ m p + c.
+    let to_dst = dst.world_from_index.try_inverse().unwrap_or_else(Matrix4::identity) * src.geometry.world_from_index;
+    let lin: crate::math::Matrix3 = to_dst.fixed_view::<3, 3>(0, 0).into_owned();
+    let cols = [lin.column(0).into_owned(), lin.column(1).into_owned(), lin.column(2).into_owned()];
+    let world = [crate::math::Vector3::x(), crate::math::Vector3::y(), crate::math::Vector3::z()];
+    let mut axes = world.to_vec();
+    axes.extend([cols[1].cross(&cols[2]), cols[2].cross(&cols[0]), cols[0].cross(&cols[1])]);
+    for e in &world {
+        for c in &cols {
+            axes.push(e.cross(c));
+        }
+    }
+    let axes: Vec<(crate::math::Vector3, f64)> = axes
+        .into_iter()
+        .filter_map(|n| n.try_normalize(1e-12))
+        .map(|n| (n, 0.5 * cols.iter().map(|c| n.dot(c).abs()).sum::<f64>() + 0.5 * (n.x.abs() + n.y.abs() + n.z.abs())))
+        .collect();
+    let half: Vec<f64> = (0..3).map(|a| 0.5 * (lin[(a, 0)].abs() + lin[(a, 1)].abs() + lin[(a, 2)].abs()) + 0.5).collect();
+    let dd = dst.dims;
+    let set: Vec<usize> = (0..src.data.len()).filter(|&i| src.data[i] != 0).collect();
+    let hits: Vec<Vec<usize>> = set
+        .par_chunks(4096)
+        .map(|chunk| {
+            let mut out = Vec::new();
+            for &i in chunk {
+                let [a, b, c] = src.geometry.unlinear(i);
+                let f = to_dst.transform_point(&Point3::new(a as f64, b as f64, c as f64));
+                let lo = [0, 1, 2].map(|k| (f[k] - half[k]).floor().max(0.0) as i64);
+                let hi = [0, 1, 2].map(|k| ((f[k] + half[k]).ceil() as i64).min(dd[k] as i64 - 1));
+                for z in lo[2]..=hi[2] {
+                    for y in lo[1]..=hi[1] {
+                        for x in lo[0]..=hi[0] {
+                            let d = f - Point3::new(x as f64, y as f64, z as f64);
+                            // Overlap with positive volume: no axis separates them or lets them only touch.
+                            if axes.iter().all(|(n, r)| n.dot(&d).abs() < r - 1e-9) {
+                                out.push(x as usize + dd[0] * (y as usize + dd[1] * z as usize));
+                            }
+                        }
+                    }
+                }
+            }
+            out
+        })
+        .collect();
+    let mut data = vec![0u8; dst.len()];
+    for v in hits.into_iter().flatten() {
+        data[v] = 1;
+    }
+    Mask { geometry: dst.clone(), data }
+}
+
 /// Nearest-neighbour resampling of a mask onto `dst` (0 outside the source).
 pub fn resample_nearest(src: &Mask, dst: &Geometry) -> Mask {
     let m = index_map(&src.geometry, dst);
@@ -110,5 +169,43 @@ mod tests {
         assert!((vol - 1000.0).abs() < 80.0, "volume {vol}");
         assert_eq!(r.at_world(&Point3::new(5.0, 5.0, 5.0)), 1);
         assert_eq!(r.at_world(&Point3::new(11.0, 5.0, 5.0)), 0);
+    }
+
+    #[test]
+    fn covering_resampling_contains_every_point_of_the_source_and_no_more_than_it_overlaps() {
+        use rand::{Rng, SeedableRng};
+        // An anisotropic, rotated source (a lumpy blob) onto an isotropic 0.4 mm grid.
+        let rot = crate::math::UnitQuat::from_scaled_axis(crate::math::Vector3::new(0.2, -0.3, 0.4)).to_rotation_matrix().into_inner();
+        let dirs = rot * Matrix3::from_diagonal(&crate::math::Vector3::new(0.7, 0.7, 1.0));
+        let g = Geometry::new([40, 40, 30], Point3::new(-14.0, -14.0, -15.0), dirs).unwrap();
+        let mut m = Mask::empty(g.clone());
+        for idx in 0..g.len() {
+            let p = g.world_of(idx) - Point3::new(0.0, 0.0, 0.0);
+            m.data[idx] = ((p.x / 5.0).powi(2) + (p.y / 4.0).powi(2) + (p.z / 3.0).powi(2) <= 1.0 || (p - crate::math::Vector3::new(4.0, 1.0, 1.0)).norm() < 2.0) as u8;
+        }
+        let (lo, hi) = world_bbox(&m).unwrap();
+        let dst = grid_covering(lo - crate::math::Vector3::repeat(1.0), hi + crate::math::Vector3::repeat(1.0), 0.4).unwrap();
+        let cov = resample_covering(&m, &dst);
+        let near = resample_nearest(&m, &dst);
+        // Every random point of every source cube lies in a set destination cube.
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let mut missed_by_nearest = 0;
+        for idx in (0..g.len()).filter(|&i| m.data[i] != 0) {
+            let [i, j, k] = g.unlinear(idx);
+            for _ in 0..20 {
+                let f = [i as f64 + rng.random::<f64>() - 0.5, j as f64 + rng.random::<f64>() - 0.5, k as f64 + rng.random::<f64>() - 0.5];
+                let p = g.world(f);
+                let v = dst.nearest_voxel(&p).unwrap();
+                assert_eq!(cov.data[v], 1, "source voxel {idx}: point {p} outside the covering");
+                missed_by_nearest += (near.data[v] == 0) as usize;
+            }
+        }
+        assert!(missed_by_nearest > 0, "nearest-neighbour resampling should lose some points");
+        // Not much more: a shell of destination voxels at most (this blob is small, 265 mm³,
+        // so the shell is a large part of it).
+        assert!(cov.volume_mm3() < 1.5 * m.volume_mm3(), "{} vs {}", cov.volume_mm3(), m.volume_mm3());
+        // The same lattice: the covering is the mask itself (touching does not count).
+        let same = resample_covering(&near, &dst);
+        assert_eq!(same.data, near.data);
     }
 }
