@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
-# Scaling tables (issue 4): end-to-end `safemargin bench` on the built-in phantom versus Nr
-# (0.4 mm grid) and versus grid spacing (Nr 25 000), with the opt-in 1 mm ensemble grid
-# (calibrated by its default 250 exact registrations) so the ensemble does not dominate.
+# Scaling tables: end-to-end `safemargin bench` on the built-in phantom versus Nr (0.4 mm
+# grid) and versus grid spacing (Nr 25 000), default configuration (the 1 mm ensemble grid
+# calibrated by 250 exact registrations, the surface criterion).
 # Prints Markdown tables; JSON per run under target/scaling/.
 #
 #   bench/scaling.sh            # Nr 1000 5000 25000 100000; spacing 0.8 0.6 0.4 0.3 0.2
@@ -11,9 +11,9 @@ root="$(cd "$(dirname "$0")/.." && pwd)"
 cargo build --release --quiet --manifest-path "$root/Cargo.toml" --bin safemargin
 out="$root/target/scaling"
 mkdir -p "$out"
-cfg="$out/grid.yaml"
-printf 'registration:\n  ensemble_grid_mm: 1.0\n' > "$cfg"
-bin="$root/target/release/safemargin"
+# A copy of the binary: a rebuild while this runs does not change what it measures.
+cp "$root/target/release/safemargin" "$out/safemargin"
+bin="$out/safemargin"
 row() {
   python3 - "$1" "$2" <<'PY'
 import json, sys
@@ -24,18 +24,18 @@ print(f"| {sys.argv[2]} | {d['ensemble_s']:.2f} | {d['registrations_per_s']:.0f}
 PY
 }
 header="| ensemble s | reg/s | growth variable s | growth uniform s | end to end s | peak MiB | volume var / uni cm³ |"
-echo "Time vs Nr (0.4 mm grid, 1 mm ensemble grid calibrated by 250 exact registrations):"
+echo "Time vs Nr (0.4 mm grid, default configuration):"
 echo "| Nr $header"
 echo "|---|---|---|---|---|---|---|---|"
 for nr in ${NRS:-1000 5000 25000 100000}; do
-  "$bin" bench --quiet --json --config "$cfg" --nr "$nr" > "$out/nr_$nr.json"
+  "$bin" bench --quiet --json --nr "$nr" > "$out/nr_$nr.json"
   row "$out/nr_$nr.json" "$nr"
 done
 echo
-echo "Time vs grid spacing (Nr 25000, 1 mm ensemble grid calibrated by 250 exact registrations):"
+echo "Time vs grid spacing (Nr 25000, default configuration):"
 echo "| spacing mm $header"
 echo "|---|---|---|---|---|---|---|---|"
 for s in ${SPACINGS:-0.8 0.6 0.4 0.3 0.2}; do
-  "$bin" bench --quiet --json --config "$cfg" --nr 25000 --spacing "$s" > "$out/spacing_$s.json"
+  "$bin" bench --quiet --json --nr 25000 --spacing "$s" > "$out/spacing_$s.json"
   row "$out/spacing_$s.json" "$s"
 done

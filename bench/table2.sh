@@ -3,18 +3,21 @@
 #   1. both methods at the paper's settings (--preset paper) and at our defaults, on the
 #      built-in phantom and on the shipped real kidney with an implanted 25 mm tumor
 #      (Nr 25 000 each);
-#   2. equal risk: the variable margin regrown to the risk the uniform margin achieved
-#      (same seed, same ensemble), volumes compared;
-#   3. voxel size: 0.4 vs 0.2 mm (our defaults, the 1 mm ensemble grid to keep it short).
-# Runs go to target/table2/. About 15 minutes on 2 cores.
+#   2. equal risk: the variable margin regrown until its risk estimate is at most the risk the
+#      uniform margin achieved (same seed, same ensemble), volumes compared;
+#   3. voxel size: 0.4 vs 0.2 mm (our defaults).
+# Runs go to target/table2/ (kept; delete to rerun). About 30 minutes on 2 cores (the paper's
+# settings register every member exactly).
 #   bench/table2.sh            NR=5000 bench/table2.sh   (quicker, noisier)
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 cargo build --release --quiet --manifest-path "$root/Cargo.toml" --bin safemargin
-bin="$root/target/release/safemargin"
 out="$root/target/table2"
 nr="${NR:-25000}"
 mkdir -p "$out"
+# A copy of the binary: a rebuild while this runs does not change what it measures.
+cp "$root/target/release/safemargin" "$out/safemargin"
+bin="$out/safemargin"
 real_seg="$root/../shared/data/kidney_phantom/Kidney_Segmentation.seg.nrrd"
 if [ ! -d "$out/real-case" ]; then
   "$bin" phantom --kidney-from "$real_seg" --kidney-segment "right kidney" --tumor-diameter 25 --out "$out/real-case" >/dev/null
@@ -34,13 +37,11 @@ for c in phantom-default real-default phantom-paper real-paper; do
   a=$(python3 -c "import json,sys; m={x['method']:x for x in json.load(open(sys.argv[1]))['margins']}; print(max(m['uniform']['risk'], 1e-9))" "$out/$c/report.json")
   if [ ! -f "$out/$c-equal/report.json" ]; then
     extra=(); [[ $c == *paper ]] && extra=(--preset paper)
-    if [[ $c == phantom* ]]; then demo "$out/$c-equal" "${extra[@]}" --methods variable --alpha "$a"; else plan "$out/$c-equal" "${extra[@]}" --methods variable --alpha "$a"; fi
+    if [[ $c == phantom* ]]; then demo "$out/$c-equal" "${extra[@]}" --methods variable --stop-on-estimate --alpha "$a"; else plan "$out/$c-equal" "${extra[@]}" --methods variable --stop-on-estimate --alpha "$a"; fi
   fi
 done
-grid="$out/grid.yaml"
-printf 'registration:\n  ensemble_grid_mm: 1.0\n' > "$grid"
-[ -f "$out/voxel-0.4/report.json" ] || demo "$out/voxel-0.4" --config "$grid"
-[ -f "$out/voxel-0.2/report.json" ] || demo "$out/voxel-0.2" --config "$grid" --spacing 0.2
+[ -f "$out/voxel-0.4/report.json" ] || demo "$out/voxel-0.4"
+[ -f "$out/voxel-0.2/report.json" ] || demo "$out/voxel-0.2" --spacing 0.2
 python3 - "$out" <<'PY'
 import json, os, sys
 out = sys.argv[1]
@@ -76,5 +77,5 @@ for c in ["phantom-default", "real-default", "phantom-paper", "real-paper"]:
     u = {m["method"]: m for m in rep(c)["margins"]}["uniform"]
     v = rep(c + "-equal")["margins"][0]
     print(f"| {c} | {u['risk']:.4f} | {u['margin_volume_cm3']:.2f} | {v['risk']:.4f} | {v['margin_volume_cm3']:.2f} | {v['margin_volume_cm3'] / u['margin_volume_cm3']:.2f} |")
-t2("Voxel size (phantom, our defaults, 1 mm ensemble grid)", [("0.4 mm", "voxel-0.4"), ("0.2 mm", "voxel-0.2")])
+t2("Voxel size (phantom, our defaults)", [("0.4 mm", "voxel-0.4"), ("0.2 mm", "voxel-0.2")])
 PY
