@@ -684,9 +684,14 @@ mod tests {
         assert!(truly_positive(&roi, &margin, &shifted));
         let small: Vec<Point3> = samples.iter().map(|p| p + Vector3::new(0.5, 0.0, 0.0)).collect();
         assert!(!truly_positive(&roi, &margin, &small));
-        // No margin at all: the tumor at its own resolution (0.7 × 0.7 × 1 mm) is not inside
-        // the 0.8 mm working grid's resampled tumor everywhere: positive at the identity.
-        assert!(truly_positive(&roi, &vec![0; roi.tumor.len()], &samples));
+        // No margin at all: the working grid's tumor covers the tumor at its own resolution
+        // (0.7 × 0.7 × 1 mm → 0.8 mm, every working voxel a source voxel overlaps), so at the
+        // identity nothing is left behind; the covering's slack is under one working voxel, so a
+        // 1 mm shift leaves tissue outside.
+        let none = vec![0; roi.tumor.len()];
+        assert!(!truly_positive(&roi, &none, &samples));
+        let one: Vec<Point3> = samples.iter().map(|p| p + Vector3::new(1.0, 0.0, 0.0)).collect();
+        assert!(truly_positive(&roi, &none, &one));
     }
 
     #[test]

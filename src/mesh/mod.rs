@@ -291,6 +291,51 @@ pub fn enclose(mesh: &mut TriMesh, mask: &Mask, step_mm: f64) -> Enclosure {
     out
 }
 
+/// A lighter surface for display over a network: meshoptimizer's edge-collapse
+/// simplification (the `meshopt` bindings), which keeps the original position of every vertex
+/// it keeps, with its error bound absolute: no collapse moves the surface by more than
+/// `max_error_mm` from the input. Returns the mesh and, for each of its vertices, the index of
+/// that vertex in the input (to carry per-vertex values over).
+pub fn decimate(mesh: &TriMesh, max_error_mm: f64) -> (TriMesh, Vec<u32>) {
+    if mesh.is_empty() {
+        return (mesh.clone(), (0..mesh.vertices.len() as u32).collect());
+    }
+    let pos: Vec<u8> = mesh.vertices.iter().flat_map(|p| [p.x as f32, p.y as f32, p.z as f32]).flat_map(f32::to_le_bytes).collect();
+    let Ok(adapter) = meshopt::VertexDataAdapter::new(&pos, 12, 0) else { return (mesh.clone(), (0..mesh.vertices.len() as u32).collect()) };
+    let indices: Vec<u32> = mesh.triangles.iter().flatten().copied().collect();
+    let kept = meshopt::simplify(&indices, &adapter, 0, max_error_mm as f32, meshopt::SimplifyOptions::ErrorAbsolute, None);
+    let mut map = vec![u32::MAX; mesh.vertices.len()];
+    let mut from = Vec::new();
+    let mut vertices = Vec::new();
+    let triangles = kept
+        .chunks_exact(3)
+        .map(|t| {
+            [0, 1, 2].map(|k| {
+                let v = t[k] as usize;
+                if map[v] == u32::MAX {
+                    map[v] = vertices.len() as u32;
+                    vertices.push(mesh.vertices[v]);
+                    from.push(v as u32);
+                }
+                map[v]
+            })
+        })
+        .collect();
+    (TriMesh { vertices, triangles }, from)
+}
+
+/// The largest distance from a vertex of `a` to the surface `b`, and from a vertex of `b` to
+/// `a` (mm): the two one-sided deviations (at the vertices, where edge-collapse errors are
+/// largest).
+pub fn vertex_deviation(a: &TriMesh, b: &TriMesh) -> (f64, f64) {
+    use parry3d_f64::query::PointQuery;
+    use rayon::prelude::*;
+    let shape = |m: &TriMesh| parry3d_f64::shape::TriMesh::new(m.vertices.clone(), m.triangles.clone()).ok();
+    let (Some(sa), Some(sb)) = (shape(a), shape(b)) else { return (f64::NAN, f64::NAN) };
+    let one = |from: &TriMesh, to: &parry3d_f64::shape::TriMesh| from.vertices.par_iter().map(|p| to.distance_to_local_point(p, false)).reduce(|| 0.0, f64::max);
+    (one(a, &sb), one(b, &sa))
+}
+
 /// Extract the boundary surface of a mask in world mm: the mask is padded, lightly blurred
 /// (a [1 2 1]/4 kernel per axis, giving sub-voxel vertex positions), meshed with surface nets
 /// at the 0.5 level, oriented outward, then Taubin-smoothed `smoothing` times.

@@ -76,9 +76,50 @@ pub fn tumor_surface(roi: &Roi) -> TriMesh {
 /// scored), its thickness (distance to the tumor surface) and point risk at every vertex.
 pub fn margin_surface(roi: &Roi, result: &GrowResult, tumor_target: &MeshTarget, plan: &PlanResult, config: &Config) -> MarginSurface {
     let (mesh, enclosure) = displayed_surface(&solid_mask(roi, &result.margin));
-    let thickness_mm = mesh.vertices.iter().map(|v| (tumor_target.closest(v).0 - v).norm()).collect();
-    let point_risk = mesh.vertices.iter().map(|v| point_risk(roi.mahalanobis_d2_point(&plan.model, v, config.margin.nearest_rule))).collect();
+    with_values(mesh, enclosure, roi, tumor_target, plan, config)
+}
+
+/// A margin surface with its thickness (distance to the tumor surface) and point risk at
+/// every vertex.
+fn with_values(mesh: TriMesh, enclosure: Enclosure, roi: &Roi, tumor_target: &MeshTarget, plan: &PlanResult, config: &Config) -> MarginSurface {
+    use rayon::prelude::*;
+    let thickness_mm = mesh.vertices.par_iter().map(|v| (tumor_target.closest(v).0 - v).norm()).collect();
+    let point_risk = mesh.vertices.par_iter().map(|v| point_risk(roi.mahalanobis_d2_point(&plan.model, v, config.margin.nearest_rule))).collect();
     MarginSurface { mesh, thickness_mm, point_risk, enclosure }
+}
+
+/// Error bound of the console meshes' simplification (mm); the enclosing step after it may
+/// move vertices out a little more, and the measured deviation is reported.
+pub const CONSOLE_SIMPLIFY_MM: f64 = 0.05;
+
+/// The meshes a surgeon console receives over the network: the tumor and the (first)
+/// margin surface simplified ([`crate::mesh::decimate`], error bound
+/// [`CONSOLE_SIMPLIFY_MM`]) and then made to enclose their voxels again
+/// ([`crate::mesh::enclose`]), so the console too never shows the cut surface inside what was
+/// scored; the files keep full resolution. `deviation_mm` is the largest distance between a
+/// console mesh and its full-resolution surface (at the vertices, both ways).
+pub struct ConsoleMeshes {
+    pub tumor: TriMesh,
+    pub margin: MarginSurface,
+    pub deviation_mm: f64,
+}
+
+pub fn console_meshes(plan: &PlanResult, surfaces: &Surfaces, config: &Config) -> Option<ConsoleMeshes> {
+    let (full, _) = surfaces.margins.first()?;
+    let result = plan.margins.first()?;
+    let roi = &plan.roi;
+    let step = roi.spacing_mm / 40.0;
+    let light = |m: &TriMesh, region: &Mask| {
+        let (mut d, _) = crate::mesh::decimate(m, CONSOLE_SIMPLIFY_MM);
+        let e = enclose(&mut d, region, step);
+        let (a, b) = crate::mesh::vertex_deviation(&d, m);
+        (d, e, a.max(b))
+    };
+    let tumor_region = Mask { geometry: roi.geometry.clone(), data: roi.tumor.clone() };
+    let (tumor, _, dt) = light(&surfaces.tumor, &tumor_region);
+    let (mesh, enclosure, dm) = light(&full.mesh, &solid_mask(roi, &result.margin));
+    let margin = with_values(mesh, enclosure, roi, &surfaces.tumor_target, plan, config);
+    Some(ConsoleMeshes { tumor, margin, deviation_mm: dt.max(dm) })
 }
 
 /// A margin's thickness by direction from the tumor centre, on cells of `CELL_DEG` × `CELL_DEG`
@@ -370,11 +411,17 @@ pub struct Surfaces {
 }
 
 pub fn surfaces(plan: &PlanResult, config: &Config) -> Result<Surfaces> {
+    surfaces_of(plan, config, plan.margins.len())
+}
+
+/// [`surfaces`] of the first `count` margins only.
+pub fn surfaces_of(plan: &PlanResult, config: &Config, count: usize) -> Result<Surfaces> {
     let tumor_mesh = tumor_surface(&plan.roi);
     let tumor_target = MeshTarget::new(&tumor_mesh)?;
     let out = plan
         .margins
         .iter()
+        .take(count)
         .map(|r| {
             let surf = margin_surface(&plan.roi, r, &tumor_target, plan, config);
             let m = metrics(&plan.roi, r, &surf);

@@ -111,8 +111,8 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
     // them, and with no reader matched it keeps up to 8192 of them whatever the KeepLast
     // depth (writer.rs, remove_all_acked_changes_but_keep_depth): ~15 MB per computation
     // and a growing swab cloud twice a second. So the results and the swab cloud are only
-    // published while a reader is matched, and the newest sample is re-published when a
-    // new reader matches: latched for late joiners, with a history of one.
+    // published once a reader is matched; later readers get it from the transient-local
+    // history of one.
     let mut held: Option<crate::ros::node::ComputeOutputs> = None;
     let mut matched = [0usize; 6]; // margin, tumor, overlay, risk, registration, swab
     let latched_topics = ["~/margin_mesh", "~/tumor_mesh", "~/overlay", "~/margin_risk", "~/registration", "~/swab"].map(r);
@@ -316,8 +316,24 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
                 count(4, &|| pub_reg.get_subscription_count(&node)),
                 count(5, &|| pub_swab.get_subscription_count(&node)),
             ];
-            let fresh = |k: usize| now[k] > 0 && (matched[k] == usize::MAX || now[k] > matched[k]);
+            // A result is published once, when its topic first has a reader; readers that
+            // match later get it from the writer's transient-local history (depth 1), which
+            // is faster for a slow reader than a second copy racing the first. The swab
+            // cloud is re-sent to each newly matched reader.
+            let fresh = |k: usize| now[k] > 0 && (matched[k] == usize::MAX || (k == 5 && now[k] > matched[k]));
             if let Some(out) = &held {
+                // Small samples first: a reliable writer's large samples take their time to
+                // reach a slow reader, and must not hold up the registration and the risk.
+                if fresh(4) {
+                    let _ = pub_reg.publish(out.registration.clone());
+                }
+                // The risk of the published (first) margin: its per-vertex arrays align with
+                // ~/margin_mesh.
+                if fresh(3) {
+                    if let Some(risk) = out.risks.first() {
+                        let _ = pub_risk.publish(risk.clone());
+                    }
+                }
                 if fresh(0) {
                     let _ = pub_margin.publish(out.margin_mesh.clone());
                 }
@@ -327,21 +343,16 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
                 if fresh(2) {
                     let _ = pub_overlay.publish(out.overlay.clone());
                 }
-                // The risk of the published (first) margin: its per-vertex arrays align with
-                // ~/margin_mesh.
-                if fresh(3) {
-                    if let Some(risk) = out.risks.first() {
-                        let _ = pub_risk.publish(risk.clone());
-                    }
-                }
-                if fresh(4) {
-                    let _ = pub_reg.publish(out.registration.clone());
-                }
             }
             if fresh(5) {
                 swab_published = usize::MAX;
             }
+            // A result not yet sent (its topic has no reader) stays due.
+            let unsent: [bool; 5] = std::array::from_fn(|k| matched[k] == usize::MAX && now[k] == 0);
             matched = now;
+            for (k, _) in unsent.iter().enumerate().filter(|(_, &u)| u) {
+                matched[k] = usize::MAX;
+            }
         }
         // Swab cloud at ≤ 2 Hz while a reader is matched, status on change.
         let n = core.recorder.points().len();

@@ -131,19 +131,30 @@ pub fn compute(base: &PlanBase, job: Job, progress: Arc<AtomicU64>) -> Result<Co
     let swab_copy = swab_robot.clone();
     let plan = Plan { case: base.case.clone(), swab_robot, guess: base.guess, config: config.clone(), truth: None };
     let result = plan.run(&Counter(progress)).map_err(|e| e.to_string())?;
-    let crate::report::Surfaces { tumor, margins: surfaces, .. } = crate::report::surfaces(&result, &config).map_err(|e| e.to_string())?;
+    // The console is shown the first margin: its full surface (for the metrics) and the
+    // lighter console meshes (what goes over the network).
+    let full = crate::report::surfaces_of(&result, &config, 1).map_err(|e| e.to_string())?;
+    let console = crate::report::console_meshes(&result, &full, &config).ok_or("no margin computed")?;
     let robot_from_image = result.nominal.image_from_robot.inverse();
     let elapsed = start.elapsed().as_secs_f64();
-    let (first_surface, first_metrics) = surfaces.first().ok_or("no margin computed")?;
+    let (_, first_metrics) = full.margins.first().ok_or("no margin computed")?;
+    let first_surface = &console.margin;
+    tracing::info!(
+        "console meshes: margin {} → {} triangles, tumor {} → {} triangles, largest deviation from the full surfaces {:.3} mm",
+        full.margins[0].0.mesh.triangles.len(),
+        console.margin.mesh.triangles.len(),
+        full.tumor.triangles.len(),
+        console.tumor.triangles.len(),
+        console.deviation_mm
+    );
     let colours: Vec<ColorRGBA> = first_surface.thickness_mm.iter().map(|&t| convert::thickness_colour(t, 3.0)).collect();
     let white = ColorRGBA { r: 1.0, g: 1.0, b: 1.0, a: 1.0 };
     let margin_mesh = convert::triangle_marker(&first_surface.mesh, &robot_from_image, frame, stamp_ns, "margin", 0, white, Some(&colours));
-    let tumor_mesh = convert::triangle_marker(&tumor, &robot_from_image, frame, stamp_ns, "tumor", 1, ColorRGBA { r: 0.9, g: 0.15, b: 0.15, a: 1.0 }, None);
+    let tumor_mesh = convert::triangle_marker(&console.tumor, &robot_from_image, frame, stamp_ns, "tumor", 1, ColorRGBA { r: 0.9, g: 0.15, b: 0.15, a: 1.0 }, None);
     let mut clear = Marker { header: convert::header(frame, stamp_ns), action: Marker::DELETEALL, ..Default::default() };
     clear.pose.orientation.w = 1.0;
     let overlay = MarkerArray { markers: vec![clear, tumor_mesh.clone(), margin_mesh.clone(), convert::points_marker(&swab_copy, frame, stamp_ns)] };
-    let risks = surfaces
-        .iter()
+    let risks = std::iter::once((first_surface, first_metrics))
         .map(|(s, m)| MarginRisk {
             header: convert::header(frame, stamp_ns),
             tolerance: alpha,

@@ -1,0 +1,183 @@
+"""A dVRK-side ROS 2 graph in real rclpy (rmw_fastrtps_cpp, the ROS 2 default middleware)
+against the safemargin node: publishes the bag's kinematics and pedal as the dVRK does,
+calls the Trigger services and ComputeMargin, and receives every output as an early
+subscriber and as a console that joins late. Prints one JSON object.
+
+Usage: rclpy_console.py BAG_DIR NODE_NAMESPACE   (e.g. /safemargin)
+
+Needs the project's interface package on the paths (scripts/setup-ros.sh prints them).
+"""
+import json
+import sys
+import threading
+import time
+from pathlib import Path
+
+import rclpy
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from geometry_msgs.msg import PoseStamped, TransformStamped
+from sensor_msgs.msg import Joy, PointCloud2
+from std_srvs.srv import Trigger
+from visualization_msgs.msg import Marker, MarkerArray
+from safemargin.msg import MarginRisk, Status
+from safemargin.srv import ComputeMargin
+
+LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL, history=HistoryPolicy.KEEP_LAST)
+
+
+def bag_messages(bag):
+    """(log_time_ns, topic, raw CDR) of every message, in log-time order (mcap reader)."""
+    from mcap.reader import make_reader
+
+    out = []
+    for f in sorted(Path(bag).glob("*.mcap")):
+        with open(f, "rb") as fh:
+            for _schema, channel, message in make_reader(fh).iter_messages():
+                out.append((message.log_time, channel.topic, bytes(message.data)))
+    out.sort(key=lambda m: m[0])
+    return out
+
+
+TOPICS = [("margin_mesh", Marker), ("tumor_mesh", Marker), ("overlay", MarkerArray), ("margin_risk", MarginRisk), ("status", Status), ("registration", TransformStamped), ("swab", PointCloud2)]
+
+
+class Console(Node):
+    """Subscribes to the node's outputs, raw (the serialised bytes: the arrival time is the
+    transport's, not rclpy's deserialisation of a large sample), and keeps the newest of each
+    with its first and latest arrival time; `decoded()` deserialises them afterwards."""
+
+    def __init__(self, name, ns):
+        super().__init__(name)
+        self.got = {}
+        self.lock = threading.Lock()
+        for topic, typ in TOPICS:
+            self.create_subscription(typ, f"{ns}/{topic}", self._keep(topic), LATCHED, raw=True)
+
+    def _keep(self, topic):
+        def cb(raw):
+            with self.lock:
+                self.got.setdefault(topic + "_first", time.monotonic())
+                self.got[topic] = (time.monotonic(), raw)
+        return cb
+
+    def decoded(self):
+        from rclpy.serialization import deserialize_message
+
+        types = dict(TOPICS)
+        with self.lock:
+            got = dict(self.got)
+        return {k: (v if k.endswith("_first") else (v[0], deserialize_message(v[1], types[k]))) for k, v in got.items()}
+
+    def wait_for(self, topics, timeout):
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            with self.lock:
+                if all(t in self.got for t in topics):
+                    return True
+            time.sleep(0.01)
+        return False
+
+
+def summary(got, since):
+    """What the console received: contents and first arrival after `since` (s) (the time the
+    callback ran: rclpy's own deserialisation of a large sample is part of it)."""
+    out = {}
+    got = {k: ((got.get(k + "_first", v[0]), v[1]) if not k.endswith("_first") else v) for k, v in got.items()}
+    if "margin_mesh" in got:
+        t, m = got["margin_mesh"]
+        out["margin_mesh"] = {"after_s": t - since, "type": m.type, "frame": m.header.frame_id, "points": len(m.points), "colors": len(m.colors), "alpha": m.color.a}
+    if "tumor_mesh" in got:
+        t, m = got["tumor_mesh"]
+        out["tumor_mesh"] = {"after_s": t - since, "points": len(m.points), "frame": m.header.frame_id}
+    if "overlay" in got:
+        t, a = got["overlay"]
+        out["overlay"] = {"after_s": t - since, "markers": [(m.ns, m.type, m.action, len(m.points)) for m in a.markers]}
+    if "margin_risk" in got:
+        t, r = got["margin_risk"]
+        out["margin_risk"] = {"after_s": t - since, "tolerance": r.tolerance, "overall_risk": r.overall_risk, "overall_risk_upper": r.overall_risk_upper, "n_registrations": r.n_registrations, "method": r.method, "thickness_values": len(r.vertex_thickness_mm), "frame": r.header.frame_id}
+    if "status" in got:
+        t, s = got["status"]
+        out["status"] = {"after_s": t - since, "state": s.state, "points": s.points, "received": s.received, "dropped": s.dropped}
+    if "registration" in got:
+        t, tf = got["registration"]
+        tr = tf.transform.translation
+        out["registration"] = {"after_s": t - since, "parent": tf.header.frame_id, "child": tf.child_frame_id, "translation": [tr.x, tr.y, tr.z]}
+    if "swab" in got:
+        t, pc = got["swab"]
+        out["swab"] = {"after_s": t - since, "width": pc.width, "height": pc.height, "point_step": pc.point_step, "fields": [f.name for f in pc.fields], "frame": pc.header.frame_id}
+    return out
+
+
+def main():
+    bag, ns = sys.argv[1], sys.argv[2].rstrip("/")
+    rclpy.init()
+    from rclpy.executors import MultiThreadedExecutor
+
+    ex = MultiThreadedExecutor()
+    dvrk = Node("dvrk")
+    early = Console("console_early", ns)
+    ex.add_node(dvrk)
+    ex.add_node(early)
+    threading.Thread(target=ex.spin, daemon=True).start()
+    out = {}
+    # The dVRK's QoS: measured_cp reliable + volatile, the pedal latched.
+    cp = dvrk.create_publisher(PoseStamped, "/PSM1/measured_cp", QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE))
+    pedal = dvrk.create_publisher(Joy, "/console/coag", QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL))
+    clients = {n: dvrk.create_client(Trigger, f"{ns}/{n}") for n in ["start_swab", "stop_swab"]}
+    compute = dvrk.create_client(ComputeMargin, f"{ns}/compute_margin")
+    for c in [compute, *clients.values()]:
+        if not c.wait_for_service(timeout_sec=30.0):
+            raise SystemExit(f"service {c.srv_name} not found")
+    # Wait until the node's subscription matched, then play the bag at 4x, raw CDR.
+    end = time.monotonic() + 30
+    while cp.get_subscription_count() == 0 and time.monotonic() < end:
+        time.sleep(0.05)
+    msgs = bag_messages(bag)
+    t0, start = msgs[0][0], time.monotonic()
+    sent = {"/PSM1/measured_cp": 0, "/console/coag": 0}
+    for log_ns, topic, raw in msgs:
+        due = (log_ns - t0) / 1e9 / 4.0
+        delay = due - (time.monotonic() - start)
+        if delay > 0:
+            time.sleep(delay)
+        (cp if topic == "/PSM1/measured_cp" else pedal).publish(raw)
+        sent[topic] += 1
+    out["sent"] = sent
+    time.sleep(1.0)
+    for n in ["stop_swab", "start_swab", "stop_swab"]:
+        r = clients[n].call_async(Trigger.Request())
+        while not r.done():
+            time.sleep(0.01)
+        out.setdefault("triggers", []).append([n, r.result().success, r.result().message])
+    req = ComputeMargin.Request()
+    req.risk_tolerance = 0.05
+    req.n_registrations = 2000
+    req.method = "variable"
+    asked = time.monotonic()
+    fut = compute.call_async(req)
+    while not fut.done() and time.monotonic() - asked < 300:
+        time.sleep(0.01)
+    resp = fut.result()
+    done = time.monotonic()
+    out["compute"] = {"success": resp.success, "message": resp.message, "overall_risk": resp.overall_risk, "overall_risk_upper": resp.overall_risk_upper, "elapsed_s": resp.elapsed_s, "call_s": done - asked}
+    # The early console: everything, measured from the reply.
+    early.wait_for(["margin_mesh", "overlay", "margin_risk", "registration"], 30.0)
+    time.sleep(0.5)
+    out["early"] = summary(early.decoded(), done)
+    # A console that joins now (transient-local, depth 1): what it gets, and how fast.
+    late = Console("console_late", ns)
+    joined = time.monotonic()
+    ex.add_node(late)
+    late.wait_for(["margin_mesh", "tumor_mesh", "overlay", "margin_risk", "registration", "swab", "status"], 60.0)
+    out["late"] = summary(late.decoded(), joined)
+    print(json.dumps(out), flush=True)
+    # Skip rclpy's teardown (it can abort while the executor's threads still spin).
+    import os
+
+    os._exit(0)
+
+
+if __name__ == "__main__":
+    main()
