@@ -1,17 +1,22 @@
 #!/usr/bin/env bash
 # Creates the Python virtual environment the interop tests use (independent readers of our
-# files and a DDS peer): target/pyenv with numpy, pynrrd, nibabel, cyclonedds, rosbags,
-# mcap and mcap-ros2-support from PyPI. Idempotent.
+# files and a DDS peer): target/pyenv with the versions pinned in
+# scripts/requirements-interop.txt (numpy, pynrrd, nibabel, cyclonedds, rosbags, mcap,
+# mcap-ros2-support). Rebuilt when the pins change; otherwise a no-op.
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 venv="$root/target/pyenv"
-stamp="$venv/.installed-v2"
-if [ -f "$stamp" ]; then exit 0; fi
+req="$root/scripts/requirements-interop.txt"
+want="$(sha256sum "$req" | cut -d' ' -f1)"
+stamp="$venv/.requirements.sha256"
+current() { cat "$stamp" 2>/dev/null || true; }
+if [ "$(current)" = "$want" ]; then exit 0; fi
 mkdir -p "$root/target"
 exec 9>"$root/target/.pyenv.lock"
 flock 9
-if [ -f "$stamp" ]; then exit 0; fi
+if [ "$(current)" = "$want" ]; then exit 0; fi
+rm -rf "$venv"
 python3 -m venv "$venv"
-"$venv/bin/pip" install --quiet --disable-pip-version-check numpy pynrrd nibabel cyclonedds rosbags mcap mcap-ros2-support
-touch "$stamp"
-echo "python interop environment ready: $venv"
+"$venv/bin/pip" install --quiet --disable-pip-version-check -r "$req"
+echo "$want" > "$stamp"
+echo "python interop environment ready: $venv" >&2

@@ -1,13 +1,16 @@
 #!/usr/bin/env bash
-# The one command that runs all tests: installs the Python interop environment (pynrrd,
-# nibabel, cyclonedds, rosbags, mcap) into target/pyenv and Debian's chromium (report.html
-# screenshot test), then runs every Rust test (unit, integration, doc) in release mode (the
-# end-to-end tests run the real pipeline), then a short cargo-fuzz smoke run of every parser; before the tests, the cargo-deny
-# license / source check and clippy with warnings as errors.
+# The one command that runs all tests. First the set-up, each step a no-op when done: the
+# Debian packages that are missing (scripts/setup-debian.sh says which), the pinned Python
+# interop environment (target/pyenv) and real ROS 2 Jazzy with our msg/ built by rosidl
+# (target/rosenv); then the cargo-deny license / source check and clippy with warnings as
+# errors; then every Rust test (unit, integration, doc) in release mode (the end-to-end tests
+# run the real pipeline; the DDS ones in private network namespaces, which needs root); then
+# a short cargo-fuzz smoke run of every parser.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+./scripts/setup-debian.sh
 ./scripts/setup-python.sh
-./scripts/setup-chromium.sh
+./scripts/setup-ros.sh
 ./scripts/supply-chain.sh
 # Lint gate: clippy on every target, warnings are errors (skipped, and said so, where the
 # clippy component is not installed).

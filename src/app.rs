@@ -29,7 +29,7 @@ pub fn load_config(preset: Preset, file: Option<&Path>) -> std::result::Result<C
     if !over.is_null() {
         merge_yaml(&mut merged, over);
     }
-    serde_yaml_ng::from_value(merged).map_err(|e| ferr(e.to_string()))
+    crate::config::with_key_path(merged).map_err(ferr)
 }
 
 /// Merge `over` into `base`: mappings key by key (recursively), anything else replaced.
@@ -232,4 +232,12 @@ pub fn check(run_dir: &Path, ensemble_csv: &Path, segment: &str, criterion: Crit
         criterion,
         alpha,
     })
+}
+
+/// The log filter: `SAFEMARGIN_LOG`, else `RUST_LOG`, else `default` (tracing's
+/// `EnvFilter` syntax, e.g. `safemargin=debug`).
+pub fn log_filter(default: impl AsRef<str>) -> tracing_subscriber::EnvFilter {
+    tracing_subscriber::EnvFilter::try_from_env("SAFEMARGIN_LOG")
+        .or_else(|_| tracing_subscriber::EnvFilter::try_from_env("RUST_LOG"))
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default.as_ref()))
 }

@@ -413,7 +413,7 @@ impl Config {
 
     /// Parse YAML text (unknown keys are errors).
     pub fn from_yaml(text: &str, path: &Path) -> Result<Self, ConfigError> {
-        serde_yaml_ng::from_str(text).map_err(|e| ConfigError::File { path: path.to_path_buf(), msg: e.to_string() })
+        with_key_path(serde_yaml_ng::Deserializer::from_str(text)).map_err(|msg| ConfigError::File { path: path.to_path_buf(), msg })
     }
 
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
@@ -516,6 +516,23 @@ impl Config {
         }
         Ok(())
     }
+}
+
+
+/// Deserialise with the key path of the first error in its message (`margin.alpha: invalid
+/// type …`), also from a merged [`serde_yaml_ng::Value`], whose own errors name no key.
+pub fn with_key_path<'de, T: serde::Deserialize<'de>, D: serde::Deserializer<'de>>(de: D) -> Result<T, String>
+where
+    D::Error: std::fmt::Display,
+{
+    serde_path_to_error::deserialize(de).map_err(|e| {
+        let path = e.path().to_string();
+        if path == "." || path.is_empty() {
+            e.inner().to_string()
+        } else {
+            format!("{path}: {}", e.inner())
+        }
+    })
 }
 
 #[cfg(test)]

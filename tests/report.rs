@@ -24,7 +24,7 @@ fn demo(out: &Path, threads: usize) {
 
 fn chromium() -> PathBuf {
     let p = PathBuf::from("/usr/bin/chromium");
-    assert!(p.exists(), "Debian's chromium is not installed: scripts/test.sh installs it (scripts/setup-chromium.sh)");
+    assert!(p.exists(), "Debian's chromium is not installed: scripts/test.sh installs it (scripts/setup-debian.sh)");
     p
 }
 

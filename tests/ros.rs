@@ -38,7 +38,7 @@ fn bag_replay_compute_and_late_console() {
     assert!(c["overall_risk"].as_f64().unwrap() <= 0.05);
     let l = &r["latched"];
     let pts = l["margin_mesh_points"].as_u64().unwrap();
-    assert!(pts > 0 && pts % 3 == 0, "TRIANGLE_LIST with {pts} points");
+    assert!(pts > 0 && pts.is_multiple_of(3), "TRIANGLE_LIST with {pts} points");
     assert_eq!(l["margin_mesh_type"], 11);
     assert_eq!(l["margin_mesh_frame"], "PSM1_base", "frame taken from the kinematics");
     let risk = &l["risk"];
@@ -96,6 +96,7 @@ fn an_ungated_swab_with_the_approach_motion_is_refused_clearly() {
 
 #[test]
 fn bad_samples_and_bad_requests_are_refused_and_the_node_keeps_serving() {
+    python();
     let r = scenario("faults");
     assert_eq!(r["inject"]["sent"], 25);
     let st = &r["status_after_inject"];
@@ -176,7 +177,7 @@ fn a_cyclonedds_client_calls_the_services_and_joins_late() {
     let late = &r["late"];
     assert_eq!(late["marker_type"], 11);
     let pts = late["marker_points"].as_u64().unwrap();
-    assert!(pts > 0 && pts % 3 == 0);
+    assert!(pts > 0 && pts.is_multiple_of(3));
     assert!(late["risk"].as_f64().unwrap() <= late["tolerance"].as_f64().unwrap());
     assert_eq!(late["vertex_values"].as_u64().unwrap(), pts);
 }
@@ -304,12 +305,65 @@ fn help_version_and_unknown_options_do_not_start_the_node() {
     };
     let help = run(&["--help"]);
     let text = String::from_utf8_lossy(&help.stdout);
-    assert!(help.status.success() && text.contains("usage:") && text.contains("call compute_margin"), "{help:?}");
+    assert!(help.status.success() && text.contains("Usage:") && text.contains("call") && text.contains("--replay"), "{help:?}");
+    let call_help = run(&["call", "compute_margin", "--help"]);
+    let text = String::from_utf8_lossy(&call_help.stdout);
+    assert!(call_help.status.success() && text.contains("--alpha") && text.contains("--nr"), "{call_help:?}");
     let v = run(&["--version"]);
     assert!(v.status.success() && String::from_utf8_lossy(&v.stdout).starts_with("safemargin_node "), "{v:?}");
-    let bad = run(&["--replya", "bags/phantom_swab"]);
-    let err = String::from_utf8_lossy(&bad.stderr);
-    // Exit 1 from the node itself, not 124 from `timeout` (which would mean it started).
-    assert_eq!(bad.status.code(), Some(1), "{err}");
-    assert!(err.contains("unknown node option '--replya'") && !err.contains("on domain"), "{err}");
+    // Usage errors exit 2 from the node itself, not 124 from `timeout` (which would mean it
+    // started or waited for a peer).
+    for bad in [&["--replya", "bags/phantom_swab"][..], &["call", "compute_margin", "--alpah", "0.05"], &["call", "compute_margin", "--alpha", "2"]] {
+        let out = run(bad);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{bad:?}: {err}");
+        assert!(err.contains(bad[bad.len() - 2]) && !err.contains("on domain"), "{bad:?}: {err}");
+    }
+}
+
+/// Real ROS 2 Jazzy (rclpy on rmw_fastrtps_cpp, from PyPI) with our msg/ built by rosidl:
+/// the kinematics and pedal in, the services and ComputeMargin, and every output to an early
+/// and a late-joining console, checked for content (not for time: bench/delivery.sh).
+#[test]
+fn a_real_rclpy_graph_on_fastdds_swabs_computes_and_receives_every_output() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let st = Command::new(root.join("scripts/setup-ros.sh")).status().expect("run scripts/setup-ros.sh");
+    assert!(st.success(), "scripts/setup-ros.sh failed");
+    let r = &scenario("rclpy")["rclpy"];
+    assert!(r["sent"]["/PSM1/measured_cp"].as_u64().unwrap() > 500, "{}", r["sent"]);
+    for t in r["triggers"].as_array().unwrap() {
+        assert_eq!(t[1], true, "{t}");
+    }
+    let c = &r["compute"];
+    assert_eq!(c["success"], true, "{c}");
+    let alpha = 0.05;
+    assert!(c["overall_risk"].as_f64().unwrap() <= alpha && c["overall_risk_upper"].as_f64().unwrap() <= alpha, "{c}");
+    for who in ["early", "late"] {
+        let g = &r[who];
+        let m = &g["margin_mesh"];
+        let n = m["points"].as_u64().unwrap();
+        assert_eq!(m["type"], 11, "{who}: a TRIANGLE_LIST");
+        assert!(n > 0 && n.is_multiple_of(3) && m["colors"].as_u64() == Some(n), "{who}: {m}");
+        let tn = g["tumor_mesh"]["points"].as_u64().unwrap();
+        assert!(tn > 0 && tn.is_multiple_of(3), "{who}: {}", g["tumor_mesh"]);
+        for k in ["margin_mesh", "tumor_mesh", "margin_risk", "swab"] {
+            assert_eq!(g[k]["frame"], "PSM1_base", "{who} {k}");
+        }
+        let k = &g["margin_risk"];
+        assert_eq!(k["tolerance"].as_f64(), Some(alpha));
+        assert!(k["overall_risk"].as_f64().unwrap() <= alpha && k["n_registrations"] == 2000, "{who}: {k}");
+        assert_eq!(k["thickness_values"].as_u64(), Some(n), "{who}: per-vertex values align with the mesh");
+        let ov = g["overlay"]["markers"].as_array().unwrap();
+        assert_eq!(ov[0][2], 3, "{who}: the overlay starts with DELETEALL");
+        let pts = |ns: &str| ov.iter().find(|x| x[0] == ns).map(|x| x[3].as_u64().unwrap());
+        assert_eq!((pts("tumor"), pts("margin")), (Some(tn), Some(n)), "{who}: overlay = the mesh topics");
+        let s = &g["status"];
+        let sw = &g["swab"];
+        assert_eq!(s["state"], "done");
+        assert_eq!(sw["width"], s["points"], "{who}: ~/swab carries the accumulated points");
+        assert_eq!(pts("swab"), s["points"].as_u64());
+        assert_eq!((sw["point_step"].as_u64(), sw["fields"].clone()), (Some(12), serde_json::json!(["x", "y", "z"])));
+        let reg = &g["registration"];
+        assert_eq!((reg["parent"].as_str(), reg["child"].as_str()), (Some("PSM1_base"), Some("ct")), "{who}: {reg}");
+    }
 }

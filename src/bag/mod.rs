@@ -156,24 +156,44 @@ impl BagWriter {
         let start = self.first_ns.unwrap_or(0);
         let duration = self.last_ns.saturating_sub(start);
         let total: u64 = self.counts.iter().sum();
-        let mut y = String::from("rosbag2_bagfile_information:\n  version: 9\n  storage_identifier: mcap\n");
-        y += &format!("  duration:\n    nanoseconds: {duration}\n  starting_time:\n    nanoseconds_since_epoch: {start}\n  message_count: {total}\n");
-        y += "  topics_with_message_count:\n";
-        for (t, c) in self.topics.iter().zip(&self.counts) {
-            y += &format!(
-                "    - topic_metadata:\n        name: {}\n        type: {}\n        serialization_format: cdr\n        offered_qos_profiles: {}\n        type_description_hash: \"\"\n      message_count: {c}\n",
-                t.name,
-                t.type_name,
-                serde_json::to_string(&t.qos_yaml).unwrap_or_else(|_| "\"\"".into())
-            );
-        }
-        y += &format!("  compression_format: \"\"\n  compression_mode: \"\"\n  relative_file_paths:\n    - {}\n", self.file_name);
-        y += &format!(
-            "  files:\n    - path: {}\n      starting_time:\n        nanoseconds_since_epoch: {start}\n      duration:\n        nanoseconds: {duration}\n      message_count: {total}\n",
-            self.file_name
-        );
-        y += "  custom_data: ~\n  ros_distro: jazzy\n";
+        let topics = self
+            .topics
+            .iter()
+            .zip(&self.counts)
+            .map(|(t, &message_count)| meta::TopicWithCount {
+                topic_metadata: meta::TopicMetadata {
+                    name: &t.name,
+                    r#type: &t.type_name,
+                    serialization_format: "cdr",
+                    offered_qos_profiles: &t.qos_yaml,
+                    type_description_hash: "",
+                },
+                message_count,
+            })
+            .collect();
+        let doc = meta::Metadata {
+            rosbag2_bagfile_information: meta::Information {
+                version: 9,
+                storage_identifier: "mcap",
+                duration: meta::Nanos { nanoseconds: duration },
+                starting_time: meta::Since { nanoseconds_since_epoch: start },
+                message_count: total,
+                topics_with_message_count: topics,
+                compression_format: "",
+                compression_mode: "",
+                relative_file_paths: vec![&self.file_name],
+                files: vec![meta::File {
+                    path: &self.file_name,
+                    starting_time: meta::Since { nanoseconds_since_epoch: start },
+                    duration: meta::Nanos { nanoseconds: duration },
+                    message_count: total,
+                }],
+                custom_data: None,
+                ros_distro: "jazzy",
+            },
+        };
         let p = self.dir.join("metadata.yaml");
+        let y = serde_yaml_ng::to_string(&doc).map_err(|e| BagError::Metadata { path: p.clone(), msg: e.to_string() })?;
         let tmp = self.dir.join(".metadata.yaml.tmp");
         std::fs::write(&tmp, y).map_err(|e| BagError::Io { path: tmp.clone(), source: e })?;
         std::fs::rename(&tmp, &p).map_err(|e| BagError::Io { path: p, source: e })
@@ -187,6 +207,67 @@ impl BagWriter {
         }
         self.write_metadata()?;
         Ok(self.dir.clone())
+    }
+}
+
+/// rosbag2's `metadata.yaml` (version 9, as `ros2 bag record -s mcap` writes it), serialised
+/// with serde so that any topic or file name is quoted as YAML needs.
+mod meta {
+    use serde::Serialize;
+
+    #[derive(Serialize)]
+    pub struct Metadata<'a> {
+        pub rosbag2_bagfile_information: Information<'a>,
+    }
+
+    #[derive(Serialize)]
+    pub struct Information<'a> {
+        pub version: u32,
+        pub storage_identifier: &'a str,
+        pub duration: Nanos,
+        pub starting_time: Since,
+        pub message_count: u64,
+        pub topics_with_message_count: Vec<TopicWithCount<'a>>,
+        pub compression_format: &'a str,
+        pub compression_mode: &'a str,
+        pub relative_file_paths: Vec<&'a str>,
+        pub files: Vec<File<'a>>,
+        pub custom_data: Option<()>,
+        pub ros_distro: &'a str,
+    }
+
+    #[derive(Serialize)]
+    pub struct Nanos {
+        pub nanoseconds: u64,
+    }
+
+    #[derive(Serialize)]
+    pub struct Since {
+        pub nanoseconds_since_epoch: u64,
+    }
+
+    #[derive(Serialize)]
+    pub struct TopicWithCount<'a> {
+        pub topic_metadata: TopicMetadata<'a>,
+        pub message_count: u64,
+    }
+
+    #[derive(Serialize)]
+    pub struct TopicMetadata<'a> {
+        pub name: &'a str,
+        pub r#type: &'a str,
+        pub serialization_format: &'a str,
+        /// rosbag2 keeps the QoS profiles as a YAML document inside a string.
+        pub offered_qos_profiles: &'a str,
+        pub type_description_hash: &'a str,
+    }
+
+    #[derive(Serialize)]
+    pub struct File<'a> {
+        pub path: &'a str,
+        pub starting_time: Since,
+        pub duration: Nanos,
+        pub message_count: u64,
     }
 }
 
@@ -427,6 +508,24 @@ mod tests {
             let meta = std::fs::read_to_string(bag.join("metadata.yaml")).unwrap();
             assert!(meta.contains("message_count: 50") && meta.contains("run1_0.mcap"));
         }
+    }
+
+    #[test]
+    fn metadata_of_a_bag_whose_name_needs_quoting_is_valid_yaml() {
+        let d = tempfile::tempdir().unwrap();
+        let bag = d.path().join("run: 1 #2 'x'");
+        let mut w = BagWriter::create(&bag, &spec(), false).unwrap();
+        w.write("/a", 5, 5, &[0, 1, 0, 0]).unwrap();
+        w.finish().unwrap();
+        let text = std::fs::read_to_string(bag.join("metadata.yaml")).unwrap();
+        let v: serde_yaml_ng::Value = serde_yaml_ng::from_str(&text).unwrap();
+        let info = &v["rosbag2_bagfile_information"];
+        assert_eq!(info["relative_file_paths"][0].as_str(), Some("run: 1 #2 'x'_0.mcap"));
+        assert_eq!(info["topics_with_message_count"][0]["topic_metadata"]["offered_qos_profiles"].as_str(), Some(qos_yaml(true, false, 10).as_str()));
+        assert_eq!(info["custom_data"], serde_yaml_ng::Value::Null);
+        let (files, version) = bag_files(&bag).unwrap();
+        assert_eq!((files.len(), version), (1, Some(9)));
+        assert!(files[0].exists());
     }
 
     #[test]

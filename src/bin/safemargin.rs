@@ -65,6 +65,7 @@ enum Command {
         /// Ground-truth image_from_robot, when known (simulations): reported, not used.
         #[arg(long)]
         truth: Option<PathBuf>,
+        /// Output directory (an existing one needs --overwrite and is replaced atomically).
         #[arg(long)]
         out: PathBuf,
         #[command(flatten)]
@@ -73,13 +74,16 @@ enum Command {
     /// Generate a phantom case (procedural kidney or tumor implanted into a given kidney) and
     /// a simulated swab with its ground truth.
     Phantom {
+        /// Output directory: segmentation.seg.nrrd, swab.csv, guess.json, truth.json.
         #[arg(long)]
         out: PathBuf,
         /// Implant the tumor into this kidney segmentation instead of generating a kidney.
         #[arg(long)]
         kidney_from: Option<PathBuf>,
+        /// With --kidney-from: the kidney segment (name, case-insensitive, or label value).
         #[arg(long, default_value = "kidney")]
         kidney_segment: String,
+        /// Tumor shape: an ellipsoid, or an irregular star-shaped solid (--roughness).
         #[arg(long, value_enum, default_value = "ellipsoid")]
         tumor_shape: ShapeArg,
         /// Tumor diameter (mm); for an ellipsoid, up to three values.
@@ -91,16 +95,22 @@ enum Command {
         /// Depth of the tumor centre below the kidney surface (mm).
         #[arg(long, default_value_t = 5.0, allow_hyphen_values = true)]
         tumor_depth: f64,
+        /// Points of the simulated swab.
         #[arg(long, default_value_t = 553)]
         swab_points: usize,
+        /// Tool-tip noise of the simulated swab, σ per axis (mm).
         #[arg(long, default_value_t = 1.0)]
         swab_noise: f64,
+        /// Fraction of the exposed kidney surface the swab covers (0–1].
         #[arg(long, default_value_t = 0.5)]
         coverage: f64,
+        /// Seed of the phantom and its swab.
         #[arg(long, default_value_t = 1)]
         seed: u64,
+        /// Replace an existing output directory.
         #[arg(long)]
         overwrite: bool,
+        /// Print what was written as JSON on stdout.
         #[arg(long)]
         json: bool,
     },
@@ -109,6 +119,7 @@ enum Command {
         /// Implant a 25 mm tumor into this kidney segmentation instead of the phantom.
         #[arg(long)]
         real: Option<PathBuf>,
+        /// With --real: the kidney segment (name, case-insensitive, or label value).
         #[arg(long, default_value = "right kidney")]
         real_segment: String,
         /// Also time writing every output.
@@ -193,13 +204,16 @@ enum Command {
 enum BagCommand {
     /// Write the built-in phantom's dVRK-like swab bag (PSM1 measured_cp at 100 Hz + coag pedal).
     Make {
+        /// Bag directory to write (metadata.yaml and NAME_0.mcap).
         #[arg(long)]
         out: PathBuf,
+        /// Seed of the phantom whose swab the bag replays.
         #[arg(long, default_value_t = 1)]
         case_seed: u64,
     },
     /// Record kinematics topics from the ROS graph (types PoseStamped, PointStamped, Joy).
     Record {
+        /// Bag directory to write (durable: every flushed message survives a crash).
         #[arg(long)]
         out: PathBuf,
         /// Seconds to record.
@@ -211,14 +225,18 @@ enum BagCommand {
     },
     /// Summarise a bag (directory or .mcap).
     Info {
+        /// The bag: a rosbag2 directory or one .mcap file.
         bag: PathBuf,
+        /// Print the summary as JSON on stdout.
         #[arg(long)]
         json: bool,
     },
     /// Play a bag's PoseStamped and Joy topics into the ROS graph with the original timing
     /// (run it inside launch_scripts/netns.sh or on a real robot network).
     Play {
+        /// The bag: a rosbag2 directory or one .mcap file.
         bag: PathBuf,
+        /// Playback speed (2 = twice as fast).
         #[arg(long, default_value_t = 1.0)]
         rate: f64,
         /// Repeat forever.
@@ -434,7 +452,7 @@ impl Progress for Bars {
 
 fn init_logging(quiet: bool) {
     let default = if quiet { "warn" } else { "info" };
-    let filter = tracing_subscriber::EnvFilter::try_from_env("SAFEMARGIN_LOG").unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(format!("{default},rustdds=error,ros2_client=error")));
+    let filter = safemargin::app::log_filter(format!("{default},rustdds=error,ros2_client=error"));
     let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_target(false).try_init();
 }
 
@@ -756,5 +774,37 @@ fn main() -> ExitCode {
             }
             ExitCode::FAILURE
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::CommandFactory;
+
+    /// Every argument of every subcommand, with the subcommand path, that has no help text.
+    fn undocumented(cmd: &clap::Command, path: &str, out: &mut Vec<String>) {
+        for a in cmd.get_arguments() {
+            let id = a.get_id().as_str();
+            if id != "help" && id != "version" && a.get_help().is_none() && a.get_long_help().is_none() {
+                out.push(format!("{path} {id}"));
+            }
+        }
+        for sub in cmd.get_subcommands() {
+            undocumented(sub, &format!("{path} {}", sub.get_name()), out);
+        }
+    }
+
+    #[test]
+    fn every_option_and_subcommand_has_help() {
+        let cmd = super::Cli::command();
+        cmd.clone().debug_assert();
+        let mut missing = Vec::new();
+        undocumented(&cmd, "safemargin", &mut missing);
+        for sub in cmd.get_subcommands().flat_map(|s| std::iter::once(s).chain(s.get_subcommands())) {
+            if sub.get_about().is_none() && sub.get_name() != "help" {
+                missing.push(format!("subcommand {}", sub.get_name()));
+            }
+        }
+        assert!(missing.is_empty(), "options without help: {missing:?}");
     }
 }

@@ -1,5 +1,5 @@
 //! `safemargin_node`: the ROS 2 node (pure Rust, ros2-client, DDS), and small service /
-//! topic tools for scripts. Usage: [`USAGE`] (`safemargin_node --help`).
+//! topic tools for scripts (`safemargin_node --help`).
 
 #![forbid(unsafe_code)]
 
@@ -7,111 +7,193 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Duration;
 
+use clap::{Args, Parser, Subcommand, ValueEnum};
 use safemargin::ros::msgs::ComputeMarginRequest;
 use safemargin::ros::node::{tools, NodeCore, RunOptions};
 use safemargin::ros::params::{load_params, parse_ros_args};
 
-fn flag<T: std::str::FromStr>(rest: &[String], name: &str) -> Result<Option<T>, String> {
-    match rest.iter().position(|a| a == name) {
-        None => Ok(None),
-        Some(i) => {
-            let v = rest.get(i + 1).ok_or(format!("{name} needs a value"))?;
-            v.parse::<T>().map(Some).map_err(|_| format!("{name}: '{v}' is not valid"))
-        }
+/// The node, or one of its tools. Arguments after `--ros-args` are ROS's (`-r`, `-p`,
+/// `--params-file`); everything before it is parsed here, and anything unknown is refused
+/// (exit 2) before any DDS traffic.
+#[derive(Parser)]
+#[command(
+    name = "safemargin_node",
+    version,
+    about = "The safemargin ROS 2 node (ros2-client over DDS), and small DDS tools for scripts",
+    override_usage = "safemargin_node [--replay BAG] [--rate R] [--ros-args -r __ns:=NS -r __node:=NAME -r from:=to -p k:=v --params-file F]\n       safemargin_node <call|latched|status|inject> ...",
+    after_help = "Parameters, topics, services and the action: docs/ros.md.\nDDS discovery uses multicast: run it where that is allowed (launch_scripts/netns.sh gives a\nprivate loopback-only namespace)."
+)]
+struct Cli {
+    /// Replay this rosbag2 bag (directory or .mcap) into the node's own subscriptions, through
+    /// the live code path, instead of waiting for the graph.
+    #[arg(long)]
+    replay: Option<PathBuf>,
+    /// Replay speed (2 = twice as fast).
+    #[arg(long, default_value_t = 1.0, value_parser = positive)]
+    rate: f64,
+    #[command(subcommand)]
+    tool: Option<Tool>,
+}
+
+#[derive(Subcommand)]
+enum Tool {
+    /// Call one of the node's services and print the response as JSON.
+    Call {
+        #[command(subcommand)]
+        service: Service,
+        #[command(flatten)]
+        target: Target,
+        /// Service mapping of the middleware on the other side: auto (from RMW_IMPLEMENTATION),
+        /// cyclone or enhanced (FastDDS).
+        #[arg(long, value_enum, default_value = "auto", global = true)]
+        mapping: Mapping,
+    },
+    /// Read the node's latched results (meshes, risk, registration, swab) as a late joiner
+    /// and print a summary as JSON.
+    Latched {
+        #[command(flatten)]
+        target: Target,
+    },
+    /// Read the node's ~/status and print it as JSON.
+    Status {
+        #[command(flatten)]
+        target: Target,
+    },
+    /// Publish malformed kinematics samples (a fault-injection test tool).
+    Inject {
+        /// Topic to publish on.
+        #[arg(long, default_value = "/PSM1/measured_cp")]
+        topic: String,
+        /// frame_id of the samples.
+        #[arg(long, default_value = "PSM1_base")]
+        frame: String,
+        /// Also send one sample larger than the node accepts.
+        #[arg(long)]
+        oversized: bool,
+        /// Seconds to wait for the node's subscription.
+        #[arg(long, default_value_t = 120.0, value_parser = positive)]
+        timeout: f64,
+    },
+}
+
+#[derive(Subcommand)]
+enum Service {
+    /// std_srvs/Trigger: start accumulating the swab.
+    #[command(name = "start_swab")]
+    StartSwab,
+    /// std_srvs/Trigger: stop accumulating (the points are kept).
+    #[command(name = "stop_swab")]
+    StopSwab,
+    /// std_srvs/Trigger: discard the accumulated swab.
+    #[command(name = "clear_swab")]
+    ClearSwab,
+    /// safemargin/ComputeMargin: register the swab and grow the margin; unset values take
+    /// the node's parameters.
+    #[command(name = "compute_margin")]
+    ComputeMargin {
+        /// Risk tolerance α, in (0, 1).
+        #[arg(long, value_parser = unit_open)]
+        alpha: Option<f64>,
+        /// Number of registrations Nr (1 to 1000000; α·Nr must be at least 20).
+        #[arg(long, value_parser = clap::value_parser!(u32).range(1..=1_000_000))]
+        nr: Option<u32>,
+        /// Which margins to grow.
+        #[arg(long, value_enum)]
+        method: Option<MethodArg>,
+        /// Seed of the ensemble (0 is the node's seed parameter).
+        #[arg(long)]
+        seed: Option<u64>,
+    },
+}
+
+#[derive(Args)]
+struct Target {
+    /// The node's fully qualified name.
+    #[arg(long, default_value = "/safemargin", value_parser = node_name, global = true)]
+    node: String,
+    /// Seconds to wait for the node and its answer.
+    #[arg(long, default_value_t = 120.0, value_parser = positive, global = true)]
+    timeout: f64,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum Mapping {
+    Auto,
+    Cyclone,
+    Enhanced,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum MethodArg {
+    Variable,
+    Uniform,
+    Both,
+}
+
+fn positive(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(x) if x.is_finite() && x > 0.0 => Ok(x),
+        _ => Err(format!("'{s}' is not a positive number")),
     }
 }
 
-const USAGE: &str = "\
-safemargin_node: the safemargin ROS 2 node, and small DDS tools for scripts
-
-usage:
-  safemargin_node [--replay BAG] [--rate R] [--ros-args -r __ns:=NS -r __node:=NAME -r from:=to -p k:=v --params-file F]
-  safemargin_node call start_swab|stop_swab|clear_swab [--node /safemargin] [--timeout S]
-  safemargin_node call compute_margin [--alpha A] [--nr N] [--method M] [--seed S] [--node /safemargin] [--timeout S]
-  safemargin_node latched [--node /safemargin] [--timeout S]
-  safemargin_node status [--node /safemargin] [--timeout S]
-  safemargin_node inject [--topic /PSM1/measured_cp] [--frame PSM1_base] [--oversized]
-  safemargin_node --help | --version
-
-Parameters, topics and services: see the README's \"ROS 2 node\" section.
-DDS discovery uses multicast: run it where that is allowed (launch_scripts/netns.sh gives a
-private loopback-only namespace).";
-
-/// The node's own options, each taking a value (everything else must come after
-/// `--ros-args`).
-const NODE_FLAGS: [&str; 2] = ["--replay", "--rate"];
-
-/// Refuse anything in `rest` the node does not know, before any DDS traffic.
-fn check_node_options(rest: &[String]) -> Result<(), String> {
-    let mut i = 0;
-    while i < rest.len() {
-        let a = rest[i].as_str();
-        if NODE_FLAGS.contains(&a) {
-            i += 2;
-            continue;
-        }
-        return Err(format!("unknown node option '{a}' (node options: --replay BAG, --rate R; ROS arguments go after --ros-args; tools: call, latched, status, inject; see --help)"));
+fn unit_open(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(x) if x > 0.0 && x < 1.0 => Ok(x),
+        _ => Err(format!("'{s}' is not in (0, 1)")),
     }
-    Ok(())
 }
 
-fn run() -> Result<(), String> {
-    let args: Vec<String> = std::env::args().skip(1).collect();
-    let ros_start = args.iter().position(|a| a == "--ros-args").unwrap_or(args.len());
-    if args[..ros_start].iter().any(|a| a == "--help" || a == "-h") {
-        println!("{USAGE}");
-        return Ok(());
+fn node_name(s: &str) -> Result<String, String> {
+    let ok = s.starts_with('/') && s.len() > 1 && s[1..].split('/').all(|p| !p.is_empty() && p.chars().all(|c| c.is_ascii_alphanumeric() || c == '_') && !p.starts_with(|c: char| c.is_ascii_digit()));
+    if ok {
+        Ok(s.to_string())
+    } else {
+        Err(format!("'{s}' is not a fully qualified ROS node name such as /safemargin"))
     }
-    if args[..ros_start].iter().any(|a| a == "--version" || a == "-V") {
-        println!("safemargin_node {}", env!("CARGO_PKG_VERSION"));
-        return Ok(());
-    }
-    let ra = parse_ros_args(&args).map_err(|e| e.to_string())?;
-    let rest = &ra.rest;
-    let filter = tracing_subscriber::EnvFilter::try_from_env("SAFEMARGIN_LOG").unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,rustdds=error,ros2_client=error"));
+}
+
+fn run(cli: Cli, ra: safemargin::ros::params::RosArgs) -> Result<(), String> {
+    let filter = safemargin::app::log_filter("info,rustdds=error,ros2_client=error");
     let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_target(false).try_init();
-    let node = flag::<String>(rest, "--node")?.unwrap_or_else(|| "/safemargin".into());
-    let timeout = Duration::from_secs_f64(flag::<f64>(rest, "--timeout")?.unwrap_or(120.0));
-    let mapping = flag::<String>(rest, "--mapping")?.unwrap_or_else(|| "auto".into());
-    match rest.first().map(String::as_str) {
-        Some("call") => {
-            let svc = rest.get(1).ok_or("call needs a service name")?;
-            let full = format!("{}/{svc}", node.trim_end_matches('/'));
-            let json = if svc == "compute_margin" {
-                let req = ComputeMarginRequest {
-                    risk_tolerance: flag(rest, "--alpha")?.unwrap_or(0.0),
-                    n_registrations: flag(rest, "--nr")?.unwrap_or(0),
-                    method: flag(rest, "--method")?.unwrap_or_default(),
-                    seed: flag(rest, "--seed")?.unwrap_or(0),
-                };
-                serde_json::to_string(&tools::call_compute(&full, &mapping, req, timeout)?).map_err(|e| e.to_string())?
-            } else {
-                serde_json::to_string(&tools::call_trigger(&full, &mapping, timeout)?).map_err(|e| e.to_string())?
+    let print = |v: &dyn erased::Json| v.print();
+    match cli.tool {
+        Some(Tool::Call { service, target, mapping }) => {
+            let mapping = match mapping {
+                Mapping::Auto => "auto",
+                Mapping::Cyclone => "cyclone",
+                Mapping::Enhanced => "enhanced",
             };
-            println!("{json}");
-            Ok(())
+            let timeout = Duration::from_secs_f64(target.timeout);
+            let name = |svc: &str| format!("{}/{svc}", target.node.trim_end_matches('/'));
+            match service {
+                Service::ComputeMargin { alpha, nr, method, seed } => {
+                    let req = ComputeMarginRequest {
+                        risk_tolerance: alpha.unwrap_or(0.0),
+                        n_registrations: nr.unwrap_or(0),
+                        method: match method {
+                            None => String::new(),
+                            Some(MethodArg::Variable) => "variable".into(),
+                            Some(MethodArg::Uniform) => "uniform".into(),
+                            Some(MethodArg::Both) => "both".into(),
+                        },
+                        seed: seed.unwrap_or(0),
+                    };
+                    print(&tools::call_compute(&name("compute_margin"), mapping, req, timeout)?)
+                }
+                Service::StartSwab => print(&tools::call_trigger(&name("start_swab"), mapping, timeout)?),
+                Service::StopSwab => print(&tools::call_trigger(&name("stop_swab"), mapping, timeout)?),
+                Service::ClearSwab => print(&tools::call_trigger(&name("clear_swab"), mapping, timeout)?),
+            }
         }
-        Some("status") => {
-            let st = tools::read_status(&node, timeout)?;
-            println!("{}", serde_json::to_string(&st).map_err(|e| e.to_string())?);
-            Ok(())
-        }
-        Some("inject") => {
-            let topic = flag::<String>(rest, "--topic")?.unwrap_or_else(|| "/PSM1/measured_cp".into());
-            let frame = flag::<String>(rest, "--frame")?.unwrap_or_else(|| "PSM1_base".into());
-            let oversized = rest.iter().any(|a| a == "--oversized");
-            let n = tools::inject_bad_samples(&topic, &frame, timeout, oversized)?;
+        Some(Tool::Status { target }) => print(&tools::read_status(&target.node, Duration::from_secs_f64(target.timeout))?),
+        Some(Tool::Latched { target }) => print(&tools::read_latched(&target.node, Duration::from_secs_f64(target.timeout))?),
+        Some(Tool::Inject { topic, frame, oversized, timeout }) => {
+            let n = tools::inject_bad_samples(&topic, &frame, Duration::from_secs_f64(timeout), oversized)?;
             println!("{{\"sent\":{n}}}");
             Ok(())
         }
-        Some("latched") => {
-            let out = tools::read_latched(&node, timeout)?;
-            println!("{}", serde_json::to_string(&out).map_err(|e| e.to_string())?);
-            Ok(())
-        }
-        Some(other) if !other.starts_with("--") => Err(format!("unknown command '{other}' (call, latched, or node options)")),
-        _ => {
-            check_node_options(rest)?;
+        None => {
             let node_name = ra.node_name.clone().unwrap_or_else(|| "safemargin".into());
             let params = load_params(&ra.params_files, &ra.params, &node_name).map_err(|e| e.to_string())?;
             let base_dir = ra.params_files.last().and_then(|p| p.parent()).map(PathBuf::from);
@@ -120,8 +202,8 @@ fn run() -> Result<(), String> {
                 namespace: ra.namespace.clone().unwrap_or_else(|| "/".into()),
                 node_name,
                 remaps: ra.remaps.clone(),
-                replay: flag::<PathBuf>(rest, "--replay")?,
-                replay_rate: flag::<f64>(rest, "--rate")?.unwrap_or(1.0),
+                replay: cli.replay,
+                replay_rate: cli.rate,
                 base_dir,
             };
             safemargin::ros::node::dds::run(core, opts)
@@ -129,12 +211,73 @@ fn run() -> Result<(), String> {
     }
 }
 
+/// JSON printing of the tools' answers.
+mod erased {
+    pub trait Json {
+        fn print(&self) -> Result<(), String>;
+    }
+    impl<T: serde::Serialize> Json for T {
+        fn print(&self) -> Result<(), String> {
+            println!("{}", serde_json::to_string(self).map_err(|e| e.to_string())?);
+            Ok(())
+        }
+    }
+}
+
 fn main() -> ExitCode {
-    match run() {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let ra = match parse_ros_args(&args) {
+        Ok(ra) => ra,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return ExitCode::from(2);
+        }
+    };
+    // Usage errors exit 2, --help and --version 0 (clap), before any DDS traffic.
+    let cli = Cli::parse_from(std::iter::once("safemargin_node".to_string()).chain(ra.rest.iter().cloned()));
+    match run(cli, ra) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e}");
             ExitCode::FAILURE
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::CommandFactory;
+
+    fn parse(args: &[&str]) -> Result<Cli, clap::Error> {
+        Cli::try_parse_from(std::iter::once("safemargin_node").chain(args.iter().copied()))
+    }
+
+    #[test]
+    fn misspelt_and_invalid_values_are_usage_errors() {
+        Cli::command().debug_assert();
+        for bad in [
+            &["call", "compute_margin", "--alpah", "0.05"][..],
+            &["call", "compute_margin", "--alpha", "1.5"],
+            &["call", "compute_margin", "--alpha", "nan"],
+            &["call", "compute_margin", "--nr", "0"],
+            &["call", "compute_margin", "--method", "thick"],
+            &["call", "compute_margin", "--node", "safemargin"],
+            &["call", "start_swab", "--timeout", "-1"],
+            &["call", "open_pod_bay_doors"],
+            &["--replya", "bags/phantom_swab"],
+            &["--rate", "0"],
+        ] {
+            let e = parse(bad).err().unwrap_or_else(|| panic!("{bad:?} was accepted"));
+            assert_eq!(e.exit_code(), 2, "{bad:?}: {e}");
+        }
+        let ok = parse(&["call", "compute_margin", "--alpha", "0.05", "--nr", "4000", "--method", "both", "--node", "/ns/safemargin"]).unwrap();
+        match ok.tool {
+            Some(Tool::Call { service: Service::ComputeMargin { alpha, nr, method, .. }, target, .. }) => {
+                assert_eq!((alpha, nr, target.node.as_str()), (Some(0.05), Some(4000), "/ns/safemargin"));
+                assert!(matches!(method, Some(MethodArg::Both)));
+            }
+            _ => panic!("not parsed as compute_margin"),
         }
     }
 }

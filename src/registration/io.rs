@@ -26,27 +26,42 @@ pub fn read_swab_csv(path: &Path) -> Result<Vec<Point3>, InputError> {
 
 pub fn parse_swab_csv(text: &str, path: &Path) -> Result<Vec<Point3>, InputError> {
     let perr = |line: usize, msg: String| InputError::Parse { path: path.to_path_buf(), line, msg };
-    let mut lines = text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty() && !l.trim_start().starts_with('#'));
-    let Some((hl, header)) = lines.next() else {
+    // RFC 4180 with the csv crate: quoted fields (commas and quotes inside), a UTF-8 byte
+    // order mark, blank lines and '#' comment lines.
+    let text = text.strip_prefix('\u{feff}').unwrap_or(text);
+    let mut rdr = csv::ReaderBuilder::new().has_headers(true).comment(Some(b'#')).trim(csv::Trim::All).from_reader(text.as_bytes());
+    let line_of = |e: &csv::Error| e.position().map_or(0, |p| p.line() as usize);
+    let header = rdr.headers().map_err(|e| perr(line_of(&e), e.to_string()))?.clone();
+    if header.is_empty() || header.iter().all(str::is_empty) {
         return Err(InputError::Invalid { path: path.to_path_buf(), msg: "empty swab file (expected a header 'x,y,z')".into() });
-    };
-    let names: Vec<String> = header.split(',').map(|s| s.trim().trim_matches('"').to_lowercase()).collect();
+    }
+    let names: Vec<String> = header.iter().map(str::to_lowercase).collect();
     let col = |want: &str| names.iter().position(|n| n == want || *n == format!("{want}_mm"));
     let (Some(cx), Some(cy), Some(cz)) = (col("x"), col("y"), col("z")) else {
-        return Err(perr(hl + 1, format!("header must name columns x,y,z (in mm), got '{}'", header.chars().take(100).collect::<String>())));
+        let shown: String = names.join(",").chars().take(100).collect();
+        return Err(perr(header.position().map_or(1, |p| p.line() as usize), format!("header must name columns x,y,z (in mm), got '{shown}'")));
     };
     let mut pts = Vec::new();
-    for (ln, line) in lines {
-        let f: Vec<&str> = line.split(',').collect();
-        if f.len() != names.len() {
-            return Err(perr(ln + 1, format!("{} fields, the header has {}", f.len(), names.len())));
+    let mut record = csv::StringRecord::new();
+    loop {
+        match rdr.read_record(&mut record) {
+            Ok(false) => break,
+            Ok(true) => {}
+            Err(e) => {
+                let msg = match e.kind() {
+                    csv::ErrorKind::UnequalLengths { len, expected_len, .. } => format!("{len} fields, the header has {expected_len}"),
+                    _ => e.to_string(),
+                };
+                return Err(perr(line_of(&e), msg));
+            }
         }
+        let ln = record.position().map_or(0, |p| p.line() as usize);
         let mut v = [0.0; 3];
         for (a, &c) in [cx, cy, cz].iter().enumerate() {
-            let s = f[c].trim();
-            let x: f64 = s.parse().map_err(|_| perr(ln + 1, format!("column {} '{}' is not a number", names[c], s.chars().take(40).collect::<String>())))?;
+            let s = record.get(c).unwrap_or_default();
+            let x: f64 = s.parse().map_err(|_| perr(ln, format!("column {} '{}' is not a number", names[c], s.chars().take(40).collect::<String>())))?;
             if !x.is_finite() {
-                return Err(perr(ln + 1, format!("column {} is {x}: coordinates must be finite", names[c])));
+                return Err(perr(ln, format!("column {} is {x}: coordinates must be finite", names[c])));
             }
             v[a] = x;
         }
@@ -159,6 +174,12 @@ mod tests {
         let e = parse_swab_csv("x,y,z\n1,2\n", p).unwrap_err().to_string();
         assert!(e.contains("2 fields"), "{e}");
         assert!(parse_swab_csv("", p).is_err());
+        // RFC 4180: a byte order mark, quoted names, a quoted field with a comma and quotes
+        // inside, a comment line.
+        let pts = parse_swab_csv("\u{feff}\"note\",\"x_mm\",y,z\n# tip on the capsule\n\"a, \"\"b\"\"\",1,2,3\n", p).unwrap();
+        assert_eq!(pts, vec![Point3::new(1.0, 2.0, 3.0)]);
+        let e = parse_swab_csv("x,y,z\n1,2,3\n\"1,2\",3\n", p).unwrap_err().to_string();
+        assert!(e.contains("swab.csv:3") && e.contains("2 fields"), "{e}");
     }
 
     #[test]

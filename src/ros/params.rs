@@ -161,14 +161,9 @@ fn set_dotted(root: &mut serde_yaml_ng::Value, key: &str, value: serde_yaml_ng::
     }
 }
 
-/// The merged parameters as [`NodeParams`], or serde's error. `from_value`'s error loses the
-/// key's path; the same document parsed from text names it, so its message is preferred when
-/// that parse fails too (it may not: from text, `null` would be read as the string "null").
+/// The merged parameters as [`NodeParams`], or serde's error with the key's path.
 fn typed(merged: &serde_yaml_ng::Value) -> Result<NodeParams, String> {
-    serde_yaml_ng::from_value(merged.clone()).map_err(|e| {
-        let with_path = serde_yaml_ng::to_string(merged).ok().and_then(|text| serde_yaml_ng::from_str::<NodeParams>(&text).err());
-        with_path.map_or_else(|| e.to_string(), |p| p.to_string())
-    })
+    crate::config::with_key_path(merged.clone())
 }
 
 /// Parameters: defaults ← params files (section of `node_name` or `/**`) ← `-p` overrides.

@@ -239,9 +239,11 @@ def main():
         r = call(action, TriggerRequest, TriggerResponse, TriggerRequest(), 60)
         out = {"success": r.success, "message": r.message}
     elif action == "compute":
+        # compute ALPHA NR [METHOD]: sent as given, unchecked (the node must validate).
         alpha = float(sys.argv[2])
         nr = int(sys.argv[3])
-        r = call("compute_margin", ComputeRequest, ComputeResponse, ComputeRequest(risk_tolerance=alpha, n_registrations=nr, method="variable"), 300)
+        method = sys.argv[4] if len(sys.argv) > 4 else "variable"
+        r = call("compute_margin", ComputeRequest, ComputeResponse, ComputeRequest(risk_tolerance=alpha, n_registrations=nr, method=method), 300)
         out = {"success": r.success, "message": r.message, "overall_risk": r.overall_risk}
     elif action == "late":
         m = latched("margin_mesh", Marker, 30)

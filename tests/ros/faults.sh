@@ -1,11 +1,16 @@
 source "$(dirname "$0")/lib.sh"
-node n -p swab.frame_id:=PSM1_base -p gate_topic:=/console/coag >/dev/null
+py="${SAFEMARGIN_PYTHON:-$root/target/pyenv/bin/python}"
+client="$root/tests/interop/dds_client.py"
+# Cyclone's service mapping: bad requests come from the independent CycloneDDS client
+# (safemargin_node's own tool refuses them before sending).
+node n -p swab.frame_id:=PSM1_base -p gate_topic:=/console/coag -p service_mapping:=cyclone >/dev/null
+export RMW_IMPLEMENTATION=rmw_cyclonedds_cpp
 result start "$("$bin/safemargin_node" call start_swab --timeout 60)"
 result inject "$("$bin/safemargin_node" inject --timeout 30)"
 result status_after_inject "$("$bin/safemargin_node" status --timeout 10)"
 result too_few "$("$bin/safemargin_node" call compute_margin --timeout 60)"
-result bad_alpha "$("$bin/safemargin_node" call compute_margin --alpha 1.5 --timeout 60)"
-result bad_method "$("$bin/safemargin_node" call compute_margin --method banana --timeout 60)"
+result bad_alpha "$("$py" "$client" compute 1.5 0)"
+result bad_method "$("$py" "$client" compute 0 0 banana)"
 "$bin/safemargin" bag play "$root/bags/phantom_swab" --rate 8 >&2
 "$bin/safemargin_node" call compute_margin --alpha 0.05 --nr 3000 --method variable --timeout 300 > "$work/first.json" &
 first=$!

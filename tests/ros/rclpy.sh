@@ -1,0 +1,11 @@
+# A real ROS 2 Jazzy graph (rclpy on rmw_fastrtps_cpp) against the node: the dVRK side
+# publishes the bag's kinematics and pedal, calls the services and ComputeMargin, and two
+# consoles (one from the start, one joining late) receive every output.
+source "$(dirname "$0")/lib.sh"
+run="$root/target/rosenv/run"
+node n -p gate_topic:=/console/coag >/dev/null
+sleep 1
+out="$(FASTRTPS_DEFAULT_PROFILES_FILE="$root/config/fastdds_console.xml" timeout 400 "$run" python "$root/tests/interop/rclpy_console.py" "$root/bags/phantom_swab" /safemargin)" \
+  || { echo "rclpy console failed" >&2; tail -30 "$work/n.log" >&2; exit 1; }
+result rclpy "$out"
+grep -E "console meshes|computed|margin" "$work/n.log" | tail -3 >&2 || true
