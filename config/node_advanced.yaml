@@ -29,3 +29,4 @@ safemargin:
       max_points: 20000
       frame_id: ""            # accept only this frame; empty: the first sample's frame
     min_points: 20            # fewest points ~/compute_margin accepts
+    use_sim_time: false       # stamp outputs from /clock (ROS simulated time)

@@ -10,7 +10,7 @@ root="$(cd "$(dirname "$0")/.." && pwd)"
 venv="$root/target/rosenv"
 pkg="$root/target/ros_msgs"
 req="$root/scripts/requirements-ros.txt"
-want="$(cat "$req" "$0" $(find "$root/msg" -type f | sort) | sha256sum | cut -d' ' -f1)"
+want="$(cat "$req" "$0" $(find "$root/msg" "$root/tests/interop/tf2_msgs" -type f | sort) | sha256sum | cut -d' ' -f1)"
 stamp="$venv/.ready.sha256"
 current() { cat "$stamp" 2>/dev/null || true; }
 if [ "$(current)" = "$want" ]; then exit 0; fi
@@ -32,12 +32,18 @@ grep -rl --include='*.cmake' '/opt/python/cp311-cp311' "$venv/share" 2>/dev/null
   sed -i -e "s#/opt/python/cp311-cp311/lib/python3.11/site-packages/numpy/_core/include#$npinc#g" \
          -e "s#/opt/python/cp311-cp311/include/python3.11#$inc#g" "$f"
 done
-echo "scripts/setup-ros.sh: building msg/ with rosidl into $pkg" >&2
-(
-  export PATH="$venv/bin:$PATH" AMENT_PREFIX_PATH="$venv" CMAKE_PREFIX_PATH="$venv"
-  cmake -S "$root/msg" -B "$root/target/ros_msgs_build" -DCMAKE_INSTALL_PREFIX="$pkg" -DPython3_EXECUTABLE="$py" -DBUILD_TESTING=OFF >"$root/target/ros_msgs_build.log" 2>&1
-  make -C "$root/target/ros_msgs_build" -j2 install >>"$root/target/ros_msgs_build.log" 2>&1
-) || { echo "scripts/setup-ros.sh: building msg/ failed; see target/ros_msgs_build.log" >&2; tail -20 "$root/target/ros_msgs_build.log" >&2; exit 1; }
+# msg/ (our interfaces) and, for the test only, tf2_msgs/TFMessage (no wheel on PyPI; the
+# same one-line definition as ros2/geometry2), built with rosidl into one prefix.
+build() { # build SOURCE_DIR NAME
+  echo "scripts/setup-ros.sh: building $2 with rosidl into $pkg" >&2
+  (
+    export PATH="$venv/bin:$PATH" AMENT_PREFIX_PATH="$pkg:$venv" CMAKE_PREFIX_PATH="$pkg:$venv"
+    cmake -S "$1" -B "$root/target/ros_msgs_build/$2" -DCMAKE_INSTALL_PREFIX="$pkg" -DPython3_EXECUTABLE="$py" -DBUILD_TESTING=OFF >"$root/target/ros_msgs_build.log" 2>&1
+    make -C "$root/target/ros_msgs_build/$2" -j2 install >>"$root/target/ros_msgs_build.log" 2>&1
+  ) || { echo "scripts/setup-ros.sh: building $2 failed; see target/ros_msgs_build.log" >&2; tail -20 "$root/target/ros_msgs_build.log" >&2; exit 1; }
+}
+build "$root/msg" safemargin
+build "$root/tests/interop/tf2_msgs" tf2_msgs
 cat > "$venv/run" <<RUN
 #!/usr/bin/env bash
 # Run a command with ROS 2 Jazzy (target/rosenv) and the safemargin interfaces (target/ros_msgs).
@@ -48,7 +54,7 @@ export PATH="$venv/bin:\$PATH"
 exec "\$@"
 RUN
 chmod +x "$venv/run"
-"$venv/run" python -c 'from safemargin.srv import ComputeMargin; from safemargin.msg import MarginRisk, Status; import rclpy' \
+"$venv/run" python -c 'from safemargin.srv import ComputeMargin; from safemargin.msg import MarginRisk, Status; from tf2_msgs.msg import TFMessage; import rclpy' \
   || { echo "scripts/setup-ros.sh: the built interfaces do not import" >&2; exit 1; }
 echo "$want" > "$stamp"
 echo "ROS 2 environment ready: $venv/run" >&2

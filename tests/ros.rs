@@ -322,8 +322,9 @@ fn help_version_and_unknown_options_do_not_start_the_node() {
 }
 
 /// Real ROS 2 Jazzy (rclpy on rmw_fastrtps_cpp, from PyPI) with our msg/ built by rosidl:
-/// the kinematics and pedal in, the services and ComputeMargin, and every output to an early
-/// and a late-joining console, checked for content (not for time: bench/delivery.sh).
+/// the kinematics and pedal in, ROS 2 parameters, simulated time, the services and
+/// ComputeMargin, and every output (with /tf_static) to an early and a late-joining console,
+/// checked for content (not for time: bench/delivery.sh).
 #[test]
 fn a_real_rclpy_graph_on_fastdds_swabs_computes_and_receives_every_output() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
@@ -334,8 +335,27 @@ fn a_real_rclpy_graph_on_fastdds_swabs_computes_and_receives_every_output() {
     for t in r["triggers"].as_array().unwrap() {
         assert_eq!(t[1], true, "{t}");
     }
+    // ROS 2 parameters through rclpy's parameter client (what `ros2 param` uses): every one
+    // declared; the runtime ones set and validated; the rest refused with a reason.
+    let pm = &r["parameters"];
+    let names: Vec<&str> = pm["names"].as_array().unwrap().iter().filter_map(|v| v.as_str()).collect();
+    for n in ["risk_tolerance", "n_registrations", "method", "seed", "plan.segmentation", "swab.min_spacing_mm", "gate_topic", "use_sim_time"] {
+        assert!(names.contains(&n), "parameter {n} not listed: {names:?}");
+    }
+    assert_eq!(pm["initial"], serde_json::json!([0.01, 25000, "both", true]), "defaults, and -p use_sim_time:=true");
+    let set = &pm["set"];
+    for ok in ["risk_tolerance=0.05", "n_registrations=2000", "method=variable"] {
+        assert_eq!(set[ok][0], true, "{ok}: {}", set[ok]);
+    }
+    for (bad, why) in [("n_registrations=100", "at least 20"), ("plan.segmentation=/tmp/other.seg.nrrd", "start-up only"), ("risk_tolerance=1.5", "(0, 1)")] {
+        assert_eq!(set[bad][0], false, "{bad} was accepted");
+        assert!(set[bad][1].as_str().unwrap().contains(why), "{bad}: {}", set[bad][1]);
+    }
+    assert_eq!(pm["after"], serde_json::json!([0.05, 2000, "variable"]));
+    // The request left every field at 0 / "": the parameters as set took effect.
     let c = &r["compute"];
     assert_eq!(c["success"], true, "{c}");
+    assert!(c["message"].as_str().unwrap().contains("variable margin") && c["message"].as_str().unwrap().contains("Nr 2000"), "{c}");
     let alpha = 0.05;
     assert!(c["overall_risk"].as_f64().unwrap() <= alpha && c["overall_risk_upper"].as_f64().unwrap() <= alpha, "{c}");
     for who in ["early", "late"] {
@@ -365,5 +385,12 @@ fn a_real_rclpy_graph_on_fastdds_swabs_computes_and_receives_every_output() {
         assert_eq!((sw["point_step"].as_u64(), sw["fields"].clone()), (Some(12), serde_json::json!(["x", "y", "z"])));
         let reg = &g["registration"];
         assert_eq!((reg["parent"].as_str(), reg["child"].as_str()), (Some("PSM1_base"), Some("ct")), "{who}: {reg}");
+        // The registration on /tf_static (tf2_msgs/TFMessage), robot frame → image frame,
+        // stamped from /clock (use_sim_time: the dVRK side publishes 1000 s).
+        let tf = &g["tf_static"]["transforms"];
+        assert_eq!(tf.as_array().map(Vec::len), Some(1), "{who}: {tf}");
+        assert_eq!((tf[0][0].as_str(), tf[0][1].as_str(), tf[0][2].as_i64()), (Some("PSM1_base"), Some("ct"), Some(1000)), "{who}: {tf}");
+        assert_eq!(tf[0][3], reg["translation"], "{who}: /tf_static carries ~/registration");
+        assert_eq!(m["stamp_sec"], 1000, "{who}: stamped from the simulated clock");
     }
 }

@@ -91,6 +91,18 @@ pub struct TransformStamped {
     pub transform: Transform,
 }
 
+/// `rosgraph_msgs/msg/Clock` (`/clock`, ROS simulated time).
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct Clock {
+    pub clock: Time,
+}
+
+/// `tf2_msgs/msg/TFMessage` (`/tf`, `/tf_static`).
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct TFMessage {
+    pub transforms: Vec<TransformStamped>,
+}
+
 /// `sensor_msgs/msg/Joy` (dVRK pedals: `buttons[0]` 0 released, 1 pressed, 2 clicked).
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 pub struct Joy {

@@ -58,6 +58,8 @@ pub struct NodeParams {
     pub swab: SwabFilterConfig,
     /// Fewest swab points `~/compute_margin` accepts.
     pub min_points: usize,
+    /// Stamp the outputs from `/clock` (ROS simulated time) instead of the system clock.
+    pub use_sim_time: bool,
 }
 
 impl Default for NodeParams {
@@ -78,6 +80,7 @@ impl Default for NodeParams {
             journal_dir: "safemargin_journal".into(),
             swab: SwabFilterConfig::default(),
             min_points: 20,
+            use_sim_time: false,
         }
     }
 }
@@ -232,9 +235,83 @@ impl NodeParams {
     }
 }
 
+
+/// The parameters that `ros2 param set` may change while the node runs: the defaults of the
+/// next `~/compute_margin` request. Every other one is read at start-up (the plan, the swab
+/// filter, the topics): changing it mid-case could mix two plans or two swab filters.
+pub const RUNTIME_PARAMETERS: [&str; 4] = ["risk_tolerance", "n_registrations", "method", "seed"];
+
+/// Every parameter as a dotted name and its YAML value (`swab.min_spacing_mm`, …), in
+/// declaration order, without `use_sim_time` (ros2-client declares that one itself).
+pub fn flat_parameters(p: &NodeParams) -> Vec<(String, serde_yaml_ng::Value)> {
+    fn walk(prefix: &str, v: &serde_yaml_ng::Value, out: &mut Vec<(String, serde_yaml_ng::Value)>) {
+        match v {
+            serde_yaml_ng::Value::Mapping(m) => {
+                for (k, x) in m {
+                    let k = k.as_str().unwrap_or_default();
+                    walk(&if prefix.is_empty() { k.to_string() } else { format!("{prefix}.{k}") }, x, out);
+                }
+            }
+            other => out.push((prefix.to_string(), other.clone())),
+        }
+    }
+    let mut out = Vec::new();
+    if let Ok(v) = serde_yaml_ng::to_value(p) {
+        walk("", &v, &mut out);
+    }
+    out.retain(|(k, _)| k != "use_sim_time");
+    out
+}
+
+/// `p` with runtime parameter `name` set to `value`, validated as a request with these
+/// defaults would be (α in (0, 1), α·Nr ≥ 20, Nr ≤ 10⁶, a known method); or why not.
+pub fn with_runtime_parameter(p: &NodeParams, name: &str, value: serde_yaml_ng::Value) -> Result<NodeParams, String> {
+    if !RUNTIME_PARAMETERS.contains(&name) {
+        return Err(format!("'{name}' is read at start-up only (restart the node with -p {name}:=VALUE); parameters that may be set while it runs: {}", RUNTIME_PARAMETERS.join(", ")));
+    }
+    let mut merged = serde_yaml_ng::to_value(p).map_err(|e| e.to_string())?;
+    set_dotted(&mut merged, name, value);
+    let q = typed(&merged)?;
+    if !(q.risk_tolerance > 0.0 && q.risk_tolerance < 1.0) {
+        return Err(format!("risk_tolerance {} must be in (0, 1)", q.risk_tolerance));
+    }
+    if q.n_registrations == 0 || q.n_registrations > 1_000_000 {
+        return Err(format!("n_registrations {} must be in 1..=1000000", q.n_registrations));
+    }
+    crate::config::check_members_for_alpha(q.risk_tolerance, q.n_registrations as usize).map_err(|e| e.to_string())?;
+    if !["variable", "uniform", "both"].contains(&q.method.as_str()) {
+        return Err(format!("method '{}' must be variable, uniform or both", q.method.chars().take(40).collect::<String>()));
+    }
+    Ok(q)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn runtime_parameters_are_validated_and_the_rest_refused_with_a_reason() {
+        let p = NodeParams::default();
+        let flat = flat_parameters(&p);
+        assert!(flat.iter().any(|(k, _)| k == "swab.min_spacing_mm") && flat.iter().any(|(k, _)| k == "plan.segmentation"));
+        assert!(!flat.iter().any(|(k, _)| k == "use_sim_time" || k == "swab"), "leaves only, use_sim_time left to ros2-client");
+        let q = with_runtime_parameter(&p, "risk_tolerance", serde_yaml_ng::Value::from(0.05)).unwrap();
+        assert_eq!((q.risk_tolerance, q.n_registrations), (0.05, 25_000));
+        let q = with_runtime_parameter(&q, "method", serde_yaml_ng::Value::from("variable")).unwrap();
+        assert_eq!(q.method, "variable");
+        for (k, v, needle) in [
+            ("risk_tolerance", serde_yaml_ng::Value::from(1.5), "(0, 1)"),
+            ("n_registrations", serde_yaml_ng::Value::from(100), "at least 20"),
+            ("method", serde_yaml_ng::Value::from("thick"), "variable, uniform or both"),
+            ("seed", serde_yaml_ng::Value::from("x"), "seed"),
+            ("plan.segmentation", serde_yaml_ng::Value::from("/tmp/k.seg.nrrd"), "start-up only"),
+            ("swab.min_spacing_mm", serde_yaml_ng::Value::from(2.0), "start-up only"),
+        ] {
+            let e = with_runtime_parameter(&p, k, v).unwrap_err();
+            assert!(e.contains(needle), "{k}: {e}");
+        }
+        assert!(load_params(&[], &[("use_sim_time".into(), "true".into())], "safemargin").unwrap().use_sim_time);
+    }
 
     fn s(v: &[&str]) -> Vec<String> {
         v.iter().map(|x| x.to_string()).collect()

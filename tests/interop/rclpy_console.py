@@ -23,6 +23,9 @@ from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker, MarkerArray
 from safemargin.msg import MarginRisk, Status
 from safemargin.srv import ComputeMargin
+from tf2_msgs.msg import TFMessage
+from rosgraph_msgs.msg import Clock
+from rclpy.parameter import Parameter
 
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL, history=HistoryPolicy.KEEP_LAST)
 
@@ -40,7 +43,9 @@ def bag_messages(bag):
     return out
 
 
-TOPICS = [("margin_mesh", Marker), ("tumor_mesh", Marker), ("overlay", MarkerArray), ("margin_risk", MarginRisk), ("status", Status), ("registration", TransformStamped), ("swab", PointCloud2)]
+TOPICS = [("margin_mesh", Marker), ("tumor_mesh", Marker), ("overlay", MarkerArray), ("margin_risk", MarginRisk), ("status", Status), ("registration", TransformStamped), ("swab", PointCloud2), ("/tf_static", TFMessage)]
+# The simulated time the dVRK side publishes on /clock (the node runs with use_sim_time).
+SIM_SEC = 1000
 
 
 class Console(Node):
@@ -53,7 +58,7 @@ class Console(Node):
         self.got = {}
         self.lock = threading.Lock()
         for topic, typ in TOPICS:
-            self.create_subscription(typ, f"{ns}/{topic}", self._keep(topic), LATCHED, raw=True)
+            self.create_subscription(typ, topic if topic.startswith("/") else f"{ns}/{topic}", self._keep(topic), LATCHED, raw=True)
 
     def _keep(self, topic):
         def cb(raw):
@@ -87,7 +92,10 @@ def summary(got, since):
     got = {k: ((got.get(k + "_first", v[0]), v[1]) if not k.endswith("_first") else v) for k, v in got.items()}
     if "margin_mesh" in got:
         t, m = got["margin_mesh"]
-        out["margin_mesh"] = {"after_s": t - since, "type": m.type, "frame": m.header.frame_id, "points": len(m.points), "colors": len(m.colors), "alpha": m.color.a}
+        out["margin_mesh"] = {"after_s": t - since, "type": m.type, "frame": m.header.frame_id, "points": len(m.points), "colors": len(m.colors), "alpha": m.color.a, "stamp_sec": m.header.stamp.sec}
+    if "/tf_static" in got:
+        t, tf = got["/tf_static"]
+        out["tf_static"] = {"after_s": t - since, "transforms": [[x.header.frame_id, x.child_frame_id, x.header.stamp.sec, [x.transform.translation.x, x.transform.translation.y, x.transform.translation.z]] for x in tf.transforms]}
     if "tumor_mesh" in got:
         t, m = got["tumor_mesh"]
         out["tumor_mesh"] = {"after_s": t - since, "points": len(m.points), "frame": m.header.frame_id}
@@ -130,6 +138,43 @@ def main():
     for c in [compute, *clients.values()]:
         if not c.wait_for_service(timeout_sec=30.0):
             raise SystemExit(f"service {c.srv_name} not found")
+    # Simulated time on /clock, as a simulator or a bag replay with --clock would.
+    clock = dvrk.create_publisher(Clock, "/clock", QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE))
+
+    def tick():
+        while True:
+            m = Clock()
+            m.clock.sec = SIM_SEC
+            clock.publish(m)
+            time.sleep(0.05)
+
+    threading.Thread(target=tick, daemon=True).start()
+    # ROS 2 parameters, as `ros2 param list/get/set` use them (rclpy's parameter client).
+    from rclpy.parameter_client import AsyncParameterClient
+
+    pc = AsyncParameterClient(dvrk, ns)
+    if not pc.wait_for_services(timeout_sec=30.0):
+        raise SystemExit("parameter services not found")
+
+    def wait(fut, timeout=30.0):
+        end = time.monotonic() + timeout
+        while not fut.done() and time.monotonic() < end:
+            time.sleep(0.01)
+        return fut.result()
+
+    names = list(wait(pc.list_parameters()).result.names)
+    got = wait(pc.get_parameters(["risk_tolerance", "n_registrations", "method", "use_sim_time"]))
+    sets = {}
+    for name, value in [("risk_tolerance", 0.05), ("n_registrations", 2000), ("method", "variable"), ("n_registrations", 100), ("plan.segmentation", "/tmp/other.seg.nrrd"), ("risk_tolerance", 1.5)]:
+        r = wait(pc.set_parameters([Parameter(name, value=value)])).results[0]
+        sets[f"{name}={value}"] = [r.successful, r.reason]
+    after = wait(pc.get_parameters(["risk_tolerance", "n_registrations", "method"]))
+    out["parameters"] = {
+        "names": names,
+        "initial": [v.double_value if v.type == 3 else v.integer_value if v.type == 2 else v.string_value if v.type == 4 else v.bool_value for v in got.values],
+        "set": sets,
+        "after": [after.values[0].double_value, after.values[1].integer_value, after.values[2].string_value],
+    }
     # Wait until the node's subscription matched, then play the bag at 4x, raw CDR.
     end = time.monotonic() + 30
     while cp.get_subscription_count() == 0 and time.monotonic() < end:
@@ -151,10 +196,8 @@ def main():
         while not r.done():
             time.sleep(0.01)
         out.setdefault("triggers", []).append([n, r.result().success, r.result().message])
+    # Every field left at 0 / "": the node's parameters as set above (α 0.05, Nr 2000, variable).
     req = ComputeMargin.Request()
-    req.risk_tolerance = 0.05
-    req.n_registrations = 2000
-    req.method = "variable"
     asked = time.monotonic()
     fut = compute.call_async(req)
     while not fut.done() and time.monotonic() - asked < 300:
@@ -163,14 +206,14 @@ def main():
     done = time.monotonic()
     out["compute"] = {"success": resp.success, "message": resp.message, "overall_risk": resp.overall_risk, "overall_risk_upper": resp.overall_risk_upper, "elapsed_s": resp.elapsed_s, "call_s": done - asked}
     # The early console: everything, measured from the reply.
-    early.wait_for(["margin_mesh", "overlay", "margin_risk", "registration"], 30.0)
+    early.wait_for(["margin_mesh", "overlay", "margin_risk", "registration", "/tf_static"], 30.0)
     time.sleep(0.5)
     out["early"] = summary(early.decoded(), done)
     # A console that joins now (transient-local, depth 1): what it gets, and how fast.
     late = Console("console_late", ns)
     joined = time.monotonic()
     ex.add_node(late)
-    late.wait_for(["margin_mesh", "tumor_mesh", "overlay", "margin_risk", "registration", "swab", "status"], 60.0)
+    late.wait_for(["margin_mesh", "tumor_mesh", "overlay", "margin_risk", "registration", "swab", "status", "/tf_static"], 60.0)
     out["late"] = summary(late.decoded(), joined)
     print(json.dumps(out), flush=True)
     # Skip rclpy's teardown (it can abort while the executor's threads still spin).

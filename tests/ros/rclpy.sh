@@ -3,9 +3,12 @@
 # consoles (one from the start, one joining late) receive every output.
 source "$(dirname "$0")/lib.sh"
 run="$root/target/rosenv/run"
-node n -p gate_topic:=/console/coag >/dev/null
+node n -p gate_topic:=/console/coag -p use_sim_time:=true >/dev/null
 sleep 1
-out="$(FASTRTPS_DEFAULT_PROFILES_FILE="$root/config/fastdds_console.xml" timeout 400 "$run" python "$root/tests/interop/rclpy_console.py" "$root/bags/phantom_swab" /safemargin)" \
+# The console's FastDDS profile (bench/delivery.sh also measures without it: none).
+profile="${SAFEMARGIN_FASTDDS_PROFILE:-$root/config/fastdds_console.xml}"
+if [ "$profile" = none ]; then unset FASTRTPS_DEFAULT_PROFILES_FILE; else export FASTRTPS_DEFAULT_PROFILES_FILE="$profile"; fi
+out="$(timeout 400 "$run" python "$root/tests/interop/rclpy_console.py" "$root/bags/phantom_swab" /safemargin)" \
   || { echo "rclpy console failed" >&2; tail -30 "$work/n.log" >&2; exit 1; }
 result rclpy "$out"
 grep -E "console meshes|computed|margin" "$work/n.log" | tail -3 >&2 || true

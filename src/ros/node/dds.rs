@@ -8,14 +8,20 @@ use ros2_client::{
     Context, ContextOptions, MessageTypeName, Name, NodeName, NodeOptions, QosProfile, ServiceMapping, ServiceTypeName,
 };
 
-use super::{now_ns, NodeCore, RunOptions};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+
+use ros2_client::ParameterValue;
+
+use super::{NodeCore, RunOptions};
+use crate::ros::params::{flat_parameters, with_runtime_parameter, NodeParams};
 use crate::bag::read_bag;
 use crate::ros::msgs::*;
 
 macro_rules! impl_message {
     ($($t:ty),*) => { $(impl ros2_client::Message for $t {})* };
 }
-impl_message!(PoseStamped, PointStamped, Joy, Marker, MarkerArray, MarginRisk, Status, TransformStamped, PointCloud2, ComputeMarginRequest, ComputeMarginResponse, TriggerRequest, TriggerResponse);
+impl_message!(PoseStamped, PointStamped, Joy, Marker, MarkerArray, MarginRisk, Status, TransformStamped, TFMessage, Clock, PointCloud2, ComputeMarginRequest, ComputeMarginResponse, TriggerRequest, TriggerResponse);
 
 pub fn reliable(transient_local: bool, depth: usize) -> QosProfile {
     QosProfile::publisher_default()
@@ -64,6 +70,69 @@ fn name(full: &str) -> Result<Name, String> {
     Name::parse(full).map_err(|e| format!("bad ROS name '{full}': {e:?}"))
 }
 
+/// A parameter's YAML value as a ROS 2 parameter value.
+fn to_parameter(v: &serde_yaml_ng::Value) -> ParameterValue {
+    use serde_yaml_ng::Value as Y;
+    match v {
+        Y::Bool(b) => ParameterValue::Boolean(*b),
+        Y::Number(n) if n.is_i64() || n.is_u64() => n.as_i64().map_or(ParameterValue::Double(n.as_f64().unwrap_or(f64::NAN)), ParameterValue::Integer),
+        Y::Number(n) => ParameterValue::Double(n.as_f64().unwrap_or(f64::NAN)),
+        Y::String(s) => ParameterValue::String(s.clone()),
+        Y::Sequence(xs) if xs.iter().all(|x| x.is_number()) => ParameterValue::DoubleArray(xs.iter().filter_map(|x| x.as_f64()).collect()),
+        Y::Sequence(xs) => ParameterValue::StringArray(xs.iter().map(|x| x.as_str().unwrap_or_default().to_string()).collect()),
+        _ => ParameterValue::NotSet,
+    }
+}
+
+/// A ROS 2 parameter value as YAML (for validation against [`NodeParams`]).
+fn from_parameter(v: &ParameterValue) -> serde_yaml_ng::Value {
+    use serde_yaml_ng::Value as Y;
+    match v {
+        ParameterValue::NotSet => Y::Null,
+        ParameterValue::Boolean(b) => Y::Bool(*b),
+        ParameterValue::Integer(i) => Y::from(*i),
+        ParameterValue::Double(x) => Y::from(*x),
+        ParameterValue::String(s) => Y::String(s.clone()),
+        ParameterValue::ByteArray(b) => Y::Sequence(b.iter().map(|&x| Y::from(x)).collect()),
+        ParameterValue::BooleanArray(b) => Y::Sequence(b.iter().map(|&x| Y::Bool(x)).collect()),
+        ParameterValue::IntegerArray(b) => Y::Sequence(b.iter().map(|&x| Y::from(x)).collect()),
+        ParameterValue::DoubleArray(b) => Y::Sequence(b.iter().map(|&x| Y::from(x)).collect()),
+        ParameterValue::StringArray(b) => Y::Sequence(b.iter().map(|x| Y::String(x.clone())).collect()),
+    }
+}
+
+/// The node's options: every parameter declared (so `ros2 param list/get` see them), and a
+/// validator and set action that let the runtime ones ([`crate::ros::params::RUNTIME_PARAMETERS`])
+/// change, validated, into `shared` (raising `changed`), and refuse the rest with a reason.
+/// Until `started` is set the declared start-up values are accepted as they are (they were
+/// validated when loaded).
+fn node_options(p: &NodeParams, shared: &Arc<Mutex<NodeParams>>, started: &Arc<AtomicBool>, changed: &Arc<AtomicBool>) -> NodeOptions {
+    let mut options = NodeOptions::new().enable_rosout(true);
+    for (k, v) in flat_parameters(p) {
+        options = options.declare_parameter(&k, to_parameter(&v));
+    }
+    options = options.declare_parameter("use_sim_time", ParameterValue::Boolean(p.use_sim_time));
+    let (sh, st) = (shared.clone(), started.clone());
+    options = options.parameter_validator(Box::new(move |name, value| {
+        if !st.load(Ordering::SeqCst) {
+            return Ok(());
+        }
+        let cur = sh.lock().map_err(|_| "parameters unavailable".to_string())?.clone();
+        with_runtime_parameter(&cur, name, from_parameter(value)).map(|_| ())
+    }));
+    let (sh, st, ch) = (shared.clone(), started.clone(), changed.clone());
+    options.parameter_set_action(Box::new(move |name, value| {
+        if !st.load(Ordering::SeqCst) {
+            return Ok(());
+        }
+        let mut cur = sh.lock().map_err(|_| "parameters unavailable".to_string())?;
+        *cur = with_runtime_parameter(&cur, name, from_parameter(value))?;
+        tracing::info!("parameter {name} set to {}", serde_yaml_ng::to_string(&from_parameter(value)).unwrap_or_default().trim());
+        ch.store(true, Ordering::SeqCst);
+        Ok(())
+    }))
+}
+
 /// Run the node until SIGINT/SIGTERM.
 pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
@@ -72,9 +141,33 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
         let _ = ctrlc::set_handler(move || s.store(true, std::sync::atomic::Ordering::SeqCst));
     }
     let ctx = Context::with_options(ContextOptions::new().domain_id(domain_id())).map_err(|e| format!("DDS context: {e:?}"))?;
+    let shared = Arc::new(Mutex::new(core.params.clone()));
+    let (started, changed) = (Arc::new(AtomicBool::new(false)), Arc::new(AtomicBool::new(false)));
     let mut node = ctx
-        .new_node(NodeName::new(&opts.namespace, &opts.node_name).map_err(|e| format!("node name: {e:?}"))?, NodeOptions::new().enable_rosout(true))
+        .new_node(NodeName::new(&opts.namespace, &opts.node_name).map_err(|e| format!("node name: {e:?}"))?, node_options(&core.params, &shared, &started, &changed))
         .map_err(|e| format!("node: {e:?}"))?;
+    started.store(true, Ordering::SeqCst);
+    // Stamps: the system clock, or with use_sim_time the newest /clock
+    // (rosgraph_msgs/msg/Clock). Read here rather than from ros2-client's own simulated
+    // time, whose /clock reader is typed builtin_interfaces/msg/Time and so never matches a
+    // FastDDS or Cyclone /clock publisher. Best effort: matches reliable and best-effort
+    // clock publishers alike.
+    let clock_sub = if core.params.use_sim_time {
+        let t = node.create_topic(&name("/clock")?, MessageTypeName::new("rosgraph_msgs", "Clock"), &QosProfile::publisher_default().reliability_best_effort().history(History::KeepLast { depth: 1 })).map_err(|e| format!("{e:?}"))?;
+        Some(node.create_subscription::<Clock>(&t, None).map_err(|e| format!("{e:?}"))?)
+    } else {
+        None
+    };
+    let sim_ns = std::cell::Cell::new(0i64);
+    macro_rules! clock {
+        () => {
+            if clock_sub.is_some() {
+                sim_ns.get()
+            } else {
+                node.time_now().to_nanos()
+            }
+        };
+    }
     let spinner = node.spinner().map_err(|e| format!("spinner: {e:?}"))?;
     std::thread::spawn(move || {
         let _ = smol::block_on(spinner.spin());
@@ -114,8 +207,10 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
     // published once a reader is matched; later readers get it from the transient-local
     // history of one.
     let mut held: Option<crate::ros::node::ComputeOutputs> = None;
-    let mut matched = [0usize; 6]; // margin, tumor, overlay, risk, registration, swab
-    let latched_topics = ["~/margin_mesh", "~/tumor_mesh", "~/overlay", "~/margin_risk", "~/registration", "~/swab"].map(r);
+    let mut matched = [0usize; 7]; // margin, tumor, overlay, risk, registration, swab, tf_static
+    let latched_topics = ["~/margin_mesh", "~/tumor_mesh", "~/overlay", "~/margin_risk", "~/registration", "~/swab", "/tf_static"].map(r);
+    // The registration on tf (robot frame → image frame), so that RViz places the meshes.
+    let pub_tf = latched!(TFMessage, "/tf_static", "tf2_msgs", "TFMessage");
     let mut last_match_check = Instant::now();
     let pub_swab = latched!(PointCloud2, "~/swab", "sensor_msgs", "PointCloud2");
     let pub_status = latched!(Status, "~/status", "safemargin", "Status");
@@ -172,17 +267,31 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
     // (kinematics arrive at up to 1 kHz), always including the latest values.
     let mut last_status_at = Instant::now() - Duration::from_secs(10);
     let mut publish_status = |core: &NodeCore, last: &mut Option<Status>| {
-        let mut s = core.status(now_ns());
+        let mut s = core.status(clock!());
         let event = last.as_ref().is_none_or(|l| l.state != s.state || l.message != s.message);
         let counters = last.as_ref().is_some_and(|l| l.points != s.points || l.dropped != s.dropped || l.received != s.received || (l.progress - s.progress).abs() > 0.01);
         if event || (counters && last_status_at.elapsed() >= Duration::from_millis(200)) {
-            s.header.stamp = Time::from_ns(now_ns());
+            s.header.stamp = Time::from_ns(clock!());
             let _ = pub_status.publish(s.clone());
             *last = Some(s);
             last_status_at = Instant::now();
         }
     };
     while !stop.load(std::sync::atomic::Ordering::SeqCst) {
+        if let Some(c) = &clock_sub {
+            while let Ok(Some((t, _))) = c.take() {
+                sim_ns.set(t.clock.to_ns());
+            }
+        }
+        // `ros2 param set` of a runtime parameter: the next request's defaults.
+        if changed.swap(false, Ordering::SeqCst) {
+            if let Ok(p) = shared.lock() {
+                core.params.risk_tolerance = p.risk_tolerance;
+                core.params.n_registrations = p.n_registrations;
+                core.params.method = p.method.clone();
+                core.params.seed = p.seed;
+            }
+        }
         let mut busy = false;
         // Kinematics.
         for _ in 0..10_000 {
@@ -265,7 +374,7 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
                         let _ = srv_compute.send_response(id, ComputeMarginResponse { success: false, message: "a computation is already running; wait for its result".into(), ..Default::default() });
                         continue;
                     }
-                    match core.start_compute(&req, now_ns()) {
+                    match core.start_compute(&req, clock!()) {
                         Ok(()) => pending_compute = Some(id),
                         Err(resp) => {
                             tracing::warn!("compute refused: {}", resp.message);
@@ -286,7 +395,7 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
                     tracing::info!("{}", out.response.message);
                     let response = out.response.clone();
                     held = Some(out);
-                    matched = [usize::MAX; 6]; // publish the new result to every matched reader
+                    matched = [usize::MAX; 7]; // publish the new result to every matched reader
                     last_match_check = Instant::now() - Duration::from_secs(10);
                     response
                 }
@@ -308,13 +417,14 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
             // topic: ros2-client logs an ERROR ("Publisher … not known to node") for a
             // writer that has never matched one, twice a second per silent topic.
             let count = |k: usize, matched: &dyn Fn() -> usize| if node.subscription_count(&latched_topics[k]) == 0 { 0 } else { matched() };
-            let now: [usize; 6] = [
+            let now: [usize; 7] = [
                 count(0, &|| pub_margin.get_subscription_count(&node)),
                 count(1, &|| pub_tumor.get_subscription_count(&node)),
                 count(2, &|| pub_overlay.get_subscription_count(&node)),
                 count(3, &|| pub_risk.get_subscription_count(&node)),
                 count(4, &|| pub_reg.get_subscription_count(&node)),
                 count(5, &|| pub_swab.get_subscription_count(&node)),
+                count(6, &|| pub_tf.get_subscription_count(&node)),
             ];
             // A result is published once, when its topic first has a reader; readers that
             // match later get it from the writer's transient-local history (depth 1), which
@@ -326,6 +436,9 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
                 // reach a slow reader, and must not hold up the registration and the risk.
                 if fresh(4) {
                     let _ = pub_reg.publish(out.registration.clone());
+                }
+                if fresh(6) {
+                    let _ = pub_tf.publish(TFMessage { transforms: vec![out.registration.clone()] });
                 }
                 // The risk of the published (first) margin: its per-vertex arrays align with
                 // ~/margin_mesh.
@@ -348,7 +461,7 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
                 swab_published = usize::MAX;
             }
             // A result not yet sent (its topic has no reader) stays due.
-            let unsent: [bool; 5] = std::array::from_fn(|k| matched[k] == usize::MAX && now[k] == 0);
+            let unsent: [bool; 7] = std::array::from_fn(|k| k != 5 && matched[k] == usize::MAX && now[k] == 0);
             matched = now;
             for (k, _) in unsent.iter().enumerate().filter(|(_, &u)| u) {
                 matched[k] = usize::MAX;
@@ -358,7 +471,7 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
         let n = core.recorder.points().len();
         if matched[5] > 0 && n != swab_published && last_swab_pub.elapsed() > Duration::from_millis(500) {
             let frame = core.recorder.frame().unwrap_or("").to_string();
-            let _ = pub_swab.publish(crate::ros::convert::point_cloud(core.recorder.points(), &frame, now_ns()));
+            let _ = pub_swab.publish(crate::ros::convert::point_cloud(core.recorder.points(), &frame, clock!()));
             swab_published = n;
             last_swab_pub = Instant::now();
         }

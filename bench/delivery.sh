@@ -1,0 +1,46 @@
+#!/usr/bin/env bash
+# Delivery of the results to a real ROS 2 console: rclpy on rmw_fastrtps_cpp (the ROS 2
+# default), from the moment ComputeMargin replies (the computation has ended and the results
+# are published) to the first arrival of each output at a console subscribed from the start
+# ("early") and at one that joins after the reply ("late"). Times are the subscription
+# callback's (raw, before rclpy deserialises the message). RUNS runs each, with the console
+# profile config/fastdds_console.xml (4 MB socket buffers) and with FastDDS's defaults.
+# Inside a private network namespace (launch_scripts/netns.sh).
+#   bench/delivery.sh            RUNS=5 bench/delivery.sh
+set -euo pipefail
+root="$(cd "$(dirname "$0")/.." && pwd)"
+[ -n "${SAFEMARGIN_BIN:-}" ] || cargo build --release --quiet --manifest-path "$root/Cargo.toml" --bin safemargin --bin safemargin_node
+"$root/scripts/setup-ros.sh"
+runs="${RUNS:-3}"
+out="$root/target/delivery"
+mkdir -p "$out"
+for profile in console default; do
+  for i in $(seq 1 "$runs"); do
+    f="$out/$profile-$i.txt"
+    if [ "$profile" = console ]; then
+      SAFEMARGIN_BIN="${SAFEMARGIN_BIN:-$root/target/release}" "$root/launch_scripts/netns.sh" bash "$root/tests/ros/rclpy.sh" > "$f" 2>/dev/null
+    else
+      SAFEMARGIN_BIN="${SAFEMARGIN_BIN:-$root/target/release}" SAFEMARGIN_FASTDDS_PROFILE=none "$root/launch_scripts/netns.sh" bash "$root/tests/ros/rclpy.sh" > "$f" 2>/dev/null
+    fi
+  done
+done
+python3 - "$out" "$runs" <<'PY'
+import json, sys
+out, runs = sys.argv[1], int(sys.argv[2])
+topics = ["registration", "margin_risk", "margin_mesh", "tumor_mesh", "overlay"]
+print(f"| console profile | console | " + " | ".join(f"`~/{t}` s" for t in topics) + " |")
+print("|---|---|" + "---|" * len(topics))
+for profile in ["console", "default"]:
+    res = []
+    for i in range(1, runs + 1):
+        line = [l for l in open(f"{out}/{profile}-{i}.txt") if l.startswith("RESULT rclpy ")][0]
+        res.append(json.loads(line[len("RESULT rclpy "):]))
+    for who in ["early", "late"]:
+        cells = []
+        for t in topics:
+            v = sorted(max(r[who][t]["after_s"], 0.0) for r in res if t in r[who])
+            cells.append(f"{v[len(v)//2]:.3f} (max {v[-1]:.3f})" if v else "not received")
+        print(f"| {profile} | {who} | " + " | ".join(cells) + " |")
+pts = res[0]["early"]["margin_mesh"]["points"], res[0]["early"]["tumor_mesh"]["points"]
+print(f"\nmedian (max) of {runs} runs; margin mesh {pts[0]} points, tumor mesh {pts[1]} points; early times are after the reply (negative: arrived before it, shown as 0).")
+PY
