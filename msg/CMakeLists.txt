@@ -8,6 +8,7 @@ find_package(std_msgs REQUIRED)
 rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/MarginRisk.msg"
   "msg/Status.msg"
+  "msg/ToolClearance.msg"
   "srv/ComputeMargin.srv"
   DEPENDENCIES std_msgs
 )

@@ -70,6 +70,11 @@ pub struct BenchReport {
     pub outputs_s: f64,
     pub end_to_end_s: f64,
     pub peak_rss_mib: f64,
+    /// The node's live clearance (`~/tool_clearance`): mean time of one tool-tip query
+    /// (signed distance to the first margin's cut surface and to the tumor), measured after
+    /// the run over `tool_clearance_samples` tips within 5 mm of the tumor surface.
+    pub tool_clearance_us_per_sample: f64,
+    pub tool_clearance_samples: usize,
     pub machine: Machine,
 }
 
@@ -207,6 +212,33 @@ pub fn export_peers(config: Config, real_kidney: Option<(&Path, &str)>, dir: &Pa
 
 /// Run the benchmark. `real_kidney`: implant a 25 mm tumor into that segmentation's
 /// segment `kidney_segment`; otherwise the procedural phantom.
+/// One tool-tip clearance query, timed one at a time as the node makes them (one per
+/// kinematics sample): tips at the tumor surface's vertices moved by up to ±5 mm along each
+/// axis (deterministic), in the robot frame. Returns (µs per query, queries).
+fn time_clearance(result: &crate::pipeline::PlanResult, config: &Config) -> Result<(f64, usize)> {
+    let surfaces = crate::report::surfaces_of(result, config, 1)?;
+    let Some((margin, _)) = surfaces.margins.first() else { return Ok((f64::NAN, 0)) };
+    let clearance = crate::mesh::clearance::Clearance::new(&margin.mesh, &surfaces.tumor, result.nominal.image_from_robot).map_err(|msg| crate::error::OutputError::Other { path: "tool clearance".into(), msg })?;
+    let robot_from_image = result.nominal.image_from_robot.inverse();
+    let v = &surfaces.tumor.vertices;
+    let n = 20_000.min(v.len() * 10).max(1);
+    let mut state = 0x5AFEu64;
+    let mut unit = || {
+        state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        (state >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
+    };
+    let tips: Vec<crate::math::Point3> = (0..n).map(|i| robot_from_image * (v[i % v.len().max(1)] + crate::math::Vector3::new(unit(), unit(), unit()) * 5.0)).collect();
+    let t = Instant::now();
+    let mut sink = 0.0;
+    for p in &tips {
+        let c = clearance.at_robot(p);
+        sink += c.to_cut_surface_mm + c.to_tumor_mm;
+    }
+    let us = t.elapsed().as_secs_f64() * 1e6 / n as f64;
+    std::hint::black_box(sink);
+    Ok((us, n))
+}
+
 pub fn run(config: Config, real_kidney: Option<(&Path, &str)>, write_outputs: bool) -> Result<BenchReport> {
     config.validate()?;
     let t0 = Instant::now();
@@ -221,6 +253,8 @@ pub fn run(config: Config, real_kidney: Option<(&Path, &str)>, write_outputs: bo
         out.commit()?;
     }
     let outputs_s = t_out.elapsed().as_secs_f64();
+    let end_to_end_s = t0.elapsed().as_secs_f64();
+    let (tool_clearance_us_per_sample, tool_clearance_samples) = time_clearance(&result, &config)?;
     let t = &result.timings;
     let n = result.ensemble.len();
     Ok(BenchReport {
@@ -245,8 +279,10 @@ pub fn run(config: Config, real_kidney: Option<(&Path, &str)>, write_outputs: bo
             .map(|(m, (_, s))| BenchMargin { method: m.method.to_string(), seconds: *s, iterations: m.log.len().saturating_sub(1), risk: m.risk, margin_volume_cm3: m.margin.iter().filter(|&&v| v != 0).count() as f64 * result.roi.voxel_volume_mm3() / 1000.0 })
             .collect(),
         outputs_s,
-        end_to_end_s: t0.elapsed().as_secs_f64(),
+        end_to_end_s,
         peak_rss_mib: peak_rss_mib(),
+        tool_clearance_us_per_sample,
+        tool_clearance_samples,
         machine: machine(),
     })
 }

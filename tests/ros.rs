@@ -8,8 +8,14 @@ use std::process::Command;
 
 use serde_json::Value;
 
+/// One scenario at a time: several assert on timing-sensitive behaviour (1 kHz without a
+/// lost sample, computations answered within a window) that a concurrent scenario's
+/// computation on the same two cores can starve (it failed a CI run that way).
+static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 /// Run `tests/ros/<name>.sh` in a network namespace; collect its `RESULT key json` lines.
 fn scenario(name: &str) -> HashMap<String, Value> {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let bin = Path::new(env!("CARGO_BIN_EXE_safemargin_node")).parent().unwrap();
     let out = Command::new(root.join("launch_scripts/netns.sh"))
@@ -352,6 +358,23 @@ fn a_real_rclpy_graph_on_fastdds_swabs_computes_and_receives_every_output() {
         assert!(set[bad][1].as_str().unwrap().contains(why), "{bad}: {}", set[bad][1]);
     }
     assert_eq!(pm["after"], serde_json::json!([0.05, 2000, "variable"]));
+    // ~/tool_clearance: one per kinematics sample, its stamp kept; a tip at the tumor mesh's
+    // centroid is inside the tumor and deeper inside the resection; one 10 mm beyond the
+    // tumor's farthest +x vertex is outside both, 10 mm from the tumor (the nearest vertex of
+    // the console mesh, within its 0.1 mm deviation from the full surface) and nearer the cut.
+    let cl = &r["clearance"];
+    let samples = cl["samples"].as_array().unwrap();
+    assert_eq!(samples.len(), 10, "{cl}");
+    let nearest = cl["outside_nearest_tumor_vertex_mm"].as_f64().unwrap();
+    for (k, x) in samples.iter().enumerate() {
+        let (stamp, cut, tumor) = (x[0].as_i64().unwrap(), x[1].as_f64().unwrap(), x[2].as_f64().unwrap());
+        assert_eq!(stamp, 2000 + k as i64);
+        if k % 2 == 0 {
+            assert!(tumor < -5.0 && cut < tumor, "inside: {x}");
+        } else {
+            assert!(tumor <= nearest + 0.1 && tumor > nearest - 1.0 && cut > 0.0 && cut < tumor, "outside: {x}, nearest vertex {nearest} mm");
+        }
+    }
     // The request left every field at 0 / "": the parameters as set took effect.
     let c = &r["compute"];
     assert_eq!(c["success"], true, "{c}");

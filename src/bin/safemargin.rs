@@ -611,6 +611,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     println!("  outputs               {:8.2} s", r.outputs_s);
                 }
                 println!("  end to end            {:8.2} s, peak memory {:.0} MiB", r.end_to_end_s, r.peak_rss_mib);
+                println!("  tool-tip clearance    {:8.2} µs per sample (after the run: {} tips within 5 mm of the tumor, signed distance to the cut surface and the tumor)", r.tool_clearance_us_per_sample, r.tool_clearance_samples);
             }
             Ok(())
         }

@@ -1,6 +1,7 @@
 //! Triangle meshes: surface extraction from masks (surface nets + Taubin smoothing), STL and
 //! PLY I/O, normals, area-weighted sampling.
 
+pub mod clearance;
 pub mod io;
 
 use rand::Rng;

@@ -80,6 +80,20 @@ pub fn points_marker(points_mm: &[Point3], frame_id: &str, stamp_ns: i64) -> Mar
     }
 }
 
+/// The tool tip as a sphere (robot mm → m), coloured by its clearance to the tumor: red
+/// under 1 mm (or inside), amber under 3 mm, green beyond.
+pub fn tool_marker(tip_mm: &Point3, to_tumor_mm: f64, frame_id: &str, stamp_ns: i64) -> Marker {
+    let color = if to_tumor_mm < 1.0 {
+        ColorRGBA { r: 0.95, g: 0.1, b: 0.1, a: 1.0 }
+    } else if to_tumor_mm < 3.0 {
+        ColorRGBA { r: 1.0, g: 0.7, b: 0.0, a: 1.0 }
+    } else {
+        ColorRGBA { r: 0.1, g: 0.85, b: 0.2, a: 1.0 }
+    };
+    let pose = Pose { position: pt_m(tip_mm), orientation: Quaternion { w: 1.0, ..Default::default() } };
+    Marker { header: header(frame_id, stamp_ns), ns: "tool".into(), id: 3, r#type: Marker::SPHERE, action: Marker::ADD, pose, scale: Vector3 { x: 0.002, y: 0.002, z: 0.002 }, color, ..Default::default() }
+}
+
 /// Points (robot mm) as an x, y, z float32 PointCloud2 in metres.
 pub fn point_cloud(points_mm: &[Point3], frame_id: &str, stamp_ns: i64) -> PointCloud2 {
     let mut data = Vec::with_capacity(points_mm.len() * 12);

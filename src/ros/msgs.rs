@@ -192,6 +192,7 @@ pub struct CompressedImage {
 }
 
 impl Marker {
+    pub const SPHERE: i32 = 2;
     pub const POINTS: i32 = 8;
     pub const TRIANGLE_LIST: i32 = 11;
     pub const ADD: i32 = 0;
@@ -233,6 +234,14 @@ pub struct Status {
     pub received: u32,
     pub progress: f32,
     pub message: String,
+}
+
+/// `safemargin/msg/ToolClearance`.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct ToolClearance {
+    pub header: Header,
+    pub to_cut_surface_mm: f64,
+    pub to_tumor_mm: f64,
 }
 
 /// `safemargin/srv/ComputeMargin` request.
@@ -441,12 +450,13 @@ mod tests {
         let read = |p: &str| std::fs::read_to_string(dir.join(p)).unwrap();
         assert_eq!(serde_fields::<MarginRisk>(), fields(&read("msg/MarginRisk.msg")));
         assert_eq!(serde_fields::<Status>(), fields(&read("msg/Status.msg")));
+        assert_eq!(serde_fields::<ToolClearance>(), fields(&read("msg/ToolClearance.msg")));
         let srv = read("srv/ComputeMargin.srv");
         let (req, resp) = srv.split_once("\n---\n").unwrap();
         assert_eq!(serde_fields::<ComputeMarginRequest>(), fields(req));
         assert_eq!(serde_fields::<ComputeMarginResponse>(), fields(resp));
         let cmake = read("CMakeLists.txt");
-        for f in ["msg/MarginRisk.msg", "msg/Status.msg", "srv/ComputeMargin.srv"] {
+        for f in ["msg/MarginRisk.msg", "msg/Status.msg", "msg/ToolClearance.msg", "srv/ComputeMargin.srv"] {
             assert!(cmake.contains(f), "CMakeLists.txt must generate {f}");
         }
     }

@@ -21,7 +21,7 @@ from geometry_msgs.msg import PoseStamped, TransformStamped
 from sensor_msgs.msg import Joy, PointCloud2
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker, MarkerArray
-from safemargin.msg import MarginRisk, Status
+from safemargin.msg import MarginRisk, Status, ToolClearance
 from safemargin.srv import ComputeMargin
 from tf2_msgs.msg import TFMessage
 from rosgraph_msgs.msg import Clock
@@ -210,6 +210,33 @@ def main():
     time.sleep(0.5)
     out["early"] = summary(early.decoded(), done)
     # A console that joins now (transient-local, depth 1): what it gets, and how fast.
+    # Live clearance: tool tips at the tumor mesh's centroid (inside the tumor) and 10 mm
+    # beyond its farthest point along +x (outside), in the kinematics frame.
+    import math
+
+    m = early.decoded()["margin_mesh"][1]
+    tm = early.decoded()["tumor_mesh"][1]
+    pts = [(p.x, p.y, p.z) for p in tm.points]
+    cen = tuple(sum(c) / len(pts) for c in zip(*pts))
+    far = max(pts, key=lambda p: p[0])
+    outside = (far[0] + 0.010, far[1], far[2])
+    got_clear = []
+    dvrk.create_subscription(ToolClearance, f"{ns}/tool_clearance", lambda c: got_clear.append((c.header.stamp.sec, c.to_cut_surface_mm, c.to_tumor_mm)), QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE))
+    end = time.monotonic() + 10
+    while cp.get_subscription_count() == 0 and time.monotonic() < end:
+        time.sleep(0.05)
+    time.sleep(1.0)  # the node notices the reader within 0.5 s
+    for k, tip in enumerate([cen, outside] * 5):
+        msg = PoseStamped()
+        msg.header.frame_id = m.header.frame_id
+        msg.header.stamp.sec = 2000 + k
+        msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = tip
+        msg.pose.orientation.w = 1.0
+        cp.publish(msg)
+        time.sleep(0.05)
+    time.sleep(1.0)
+    nearest_vertex_mm = min(math.dist(outside, p) for p in pts) * 1000.0
+    out["clearance"] = {"samples": got_clear, "outside_nearest_tumor_vertex_mm": nearest_vertex_mm}
     late = Console("console_late", ns)
     joined = time.monotonic()
     ex.add_node(late)

@@ -21,7 +21,7 @@ use crate::ros::msgs::*;
 macro_rules! impl_message {
     ($($t:ty),*) => { $(impl ros2_client::Message for $t {})* };
 }
-impl_message!(PoseStamped, PointStamped, Joy, Marker, MarkerArray, MarginRisk, Status, TransformStamped, TFMessage, Clock, PointCloud2, ComputeMarginRequest, ComputeMarginResponse, TriggerRequest, TriggerResponse);
+impl_message!(ToolClearance, PoseStamped, PointStamped, Joy, Marker, MarkerArray, MarginRisk, Status, TransformStamped, TFMessage, Clock, PointCloud2, ComputeMarginRequest, ComputeMarginResponse, TriggerRequest, TriggerResponse);
 
 pub fn reliable(transient_local: bool, depth: usize) -> QosProfile {
     QosProfile::publisher_default()
@@ -214,6 +214,18 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
     let mut last_match_check = Instant::now();
     let pub_swab = latched!(PointCloud2, "~/swab", "sensor_msgs", "PointCloud2");
     let pub_status = latched!(Status, "~/status", "safemargin", "Status");
+    // Live clearance of the tool tip, at the kinematics rate once a margin exists, only
+    // while someone listens (RustDDS would keep thousands of unread samples).
+    macro_rules! volatile {
+        ($ty:ty, $n:expr, $pkg:expr, $tn:expr) => {{
+            let t = node.create_topic(&name(&r($n))?, MessageTypeName::new($pkg, $tn), &reliable(false, 10)).map_err(|e| format!("{e:?}"))?;
+            node.create_publisher::<$ty>(&t, None).map_err(|e| format!("{e:?}"))?
+        }};
+    }
+    let pub_clearance = volatile!(ToolClearance, "~/tool_clearance", "safemargin", "ToolClearance");
+    let pub_tool = volatile!(Marker, "~/tool_marker", "visualization_msgs", "Marker");
+    let tool_topics = [r("~/tool_clearance"), r("~/tool_marker")];
+    let mut tool_readers = [0usize; 2];
     // Services.
     let sq = reliable(false, 10);
     macro_rules! server {
@@ -300,6 +312,21 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
                     core.received += 1;
                     core.on_pose(&msg);
                     busy = true;
+                    if tool_readers != [0, 0] {
+                        if let Some(out) = &held {
+                            let s = crate::ros::convert::tool_sample(&msg);
+                            // Only in the frame the registration maps (the swab's).
+                            if s.position_mm.iter().all(|c| c.is_finite()) && s.frame_id == out.registration.header.frame_id {
+                                let c = out.clearance.at_robot(&s.position_mm);
+                                if tool_readers[0] > 0 {
+                                    let _ = pub_clearance.publish(ToolClearance { header: msg.header.clone(), to_cut_surface_mm: c.to_cut_surface_mm, to_tumor_mm: c.to_tumor_mm });
+                                }
+                                if tool_readers[1] > 0 {
+                                    let _ = pub_tool.publish(crate::ros::convert::tool_marker(&s.position_mm, c.to_tumor_mm, &s.frame_id, s.stamp_ns));
+                                }
+                            }
+                        }
+                    }
                 }
                 Ok(None) => break,
                 Err(e) => {
@@ -417,6 +444,10 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
             // topic: ros2-client logs an ERROR ("Publisher … not known to node") for a
             // writer that has never matched one, twice a second per silent topic.
             let count = |k: usize, matched: &dyn Fn() -> usize| if node.subscription_count(&latched_topics[k]) == 0 { 0 } else { matched() };
+            tool_readers = [
+                if node.subscription_count(&tool_topics[0]) == 0 { 0 } else { pub_clearance.get_subscription_count(&node) },
+                if node.subscription_count(&tool_topics[1]) == 0 { 0 } else { pub_tool.get_subscription_count(&node) },
+            ];
             let now: [usize; 7] = [
                 count(0, &|| pub_margin.get_subscription_count(&node)),
                 count(1, &|| pub_tumor.get_subscription_count(&node)),

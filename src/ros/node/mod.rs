@@ -61,6 +61,9 @@ pub struct ComputeOutputs {
     pub overlay: MarkerArray,
     pub risks: Vec<MarginRisk>,
     pub registration: TransformStamped,
+    /// The published margin's cut surface and the tumor (full resolution, image frame) with
+    /// the registration: the tool tip's live clearance.
+    pub clearance: Arc<crate::mesh::clearance::Clearance>,
 }
 
 /// A compute request with the node defaults filled in, or the reason it is refused.
@@ -136,6 +139,7 @@ pub fn compute(base: &PlanBase, job: Job, progress: Arc<AtomicU64>) -> Result<Co
     let full = crate::report::surfaces_of(&result, &config, 1).map_err(|e| e.to_string())?;
     let console = crate::report::console_meshes(&result, &full, &config).ok_or("no margin computed")?;
     let robot_from_image = result.nominal.image_from_robot.inverse();
+    let clearance = Arc::new(crate::mesh::clearance::Clearance::new(&full.margins.first().ok_or("no margin computed")?.0.mesh, &full.tumor, result.nominal.image_from_robot)?);
     let elapsed = start.elapsed().as_secs_f64();
     let (_, first_metrics) = full.margins.first().ok_or("no margin computed")?;
     let first_surface = &console.margin;
@@ -197,6 +201,7 @@ pub fn compute(base: &PlanBase, job: Job, progress: Arc<AtomicU64>) -> Result<Co
         overlay,
         risks,
         registration: convert::registration_transform(&result.nominal.image_from_robot, frame, image_frame, stamp_ns),
+        clearance,
     })
 }
 
