@@ -39,8 +39,8 @@ for profile in ["console", "default"]:
         cells = []
         for t in topics:
             v = sorted(max(r[who][t]["after_s"], 0.0) for r in res if t in r[who])
-            cells.append(f"{v[len(v)//2]:.3f} (max {v[-1]:.3f})" if v else "not received")
+            cells.append(" / ".join(f"{x:.2f}" for x in v) if v else "not received")
         print(f"| {profile} | {who} | " + " | ".join(cells) + " |")
 pts = res[0]["early"]["margin_mesh"]["points"], res[0]["early"]["tumor_mesh"]["points"]
-print(f"\nmedian (max) of {runs} runs; margin mesh {pts[0]} points, tumor mesh {pts[1]} points; early times are after the reply (negative: arrived before it, shown as 0).")
+print(f"\nEach cell: the {runs} runs, sorted (s); margin mesh {pts[0]} points, tumor mesh {pts[1]} points; early times are after the reply (arrived before it: 0).")
 PY

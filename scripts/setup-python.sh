@@ -9,12 +9,8 @@ venv="$root/target/pyenv"
 req="$root/scripts/requirements-interop.txt"
 want="$(sha256sum "$req" | cut -d' ' -f1)"
 stamp="$venv/.requirements.sha256"
-current() { cat "$stamp" 2>/dev/null || true; }
-if [ "$(current)" = "$want" ]; then exit 0; fi
-mkdir -p "$root/target"
-exec 9>"$root/target/.pyenv.lock"
-flock 9
-if [ "$(current)" = "$want" ]; then exit 0; fi
+source "$root/scripts/lib.sh"
+up_to_date "$stamp" "$want" "$root/target/.pyenv.lock"
 rm -rf "$venv"
 python3 -m venv "$venv"
 "$venv/bin/pip" install --quiet --disable-pip-version-check -r "$req"

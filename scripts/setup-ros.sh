@@ -15,12 +15,8 @@ want_env="$(cat "$req" | sha256sum | cut -d' ' -f1)"
 want="$(cat "$req" "$0" $(find "$root/msg" "$root/tests/interop/tf2_msgs" -type f | sort) | sha256sum | cut -d' ' -f1)"
 stamp="$venv/.ready.sha256"
 stamp_env="$venv/.requirements.sha256"
-current() { cat "$stamp" 2>/dev/null || true; }
-if [ "$(current)" = "$want" ]; then exit 0; fi
-mkdir -p "$root/target"
-exec 9>"$root/target/.rosenv.lock"
-flock 9
-if [ "$(current)" = "$want" ]; then exit 0; fi
+source "$root/scripts/lib.sh"
+up_to_date "$stamp" "$want" "$root/target/.rosenv.lock"
 command -v cmake >/dev/null || { echo "scripts/setup-ros.sh: needs cmake (scripts/setup-debian.sh installs it)" >&2; exit 1; }
 rm -rf "$pkg" "$root/target/ros_msgs_build"
 if [ "$(cat "$stamp_env" 2>/dev/null || true)" != "$want_env" ]; then
@@ -35,7 +31,8 @@ py="$venv/bin/python"
 # them (/opt/python/cp311-cp311/...): point them at this Python's and numpy's.
 inc="$("$py" -c 'import sysconfig; print(sysconfig.get_paths()["include"])')"
 npinc="$("$py" -c 'import numpy; print(numpy.get_include())')"
-grep -rl --include='*.cmake' '/opt/python/cp311-cp311' "$venv/share" 2>/dev/null | while read -r f; do
+# (Already patched when only msg/ is rebuilt: grep then finds nothing.)
+{ grep -rl --include='*.cmake' '/opt/python/cp311-cp311' "$venv/share" 2>/dev/null || true; } | while read -r f; do
   sed -i -e "s#/opt/python/cp311-cp311/lib/python3.11/site-packages/numpy/_core/include#$npinc#g" \
          -e "s#/opt/python/cp311-cp311/include/python3.11#$inc#g" "$f"
 done

@@ -188,12 +188,17 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
         let t = node.create_topic(&name(&r(&p.gate_topic))?, MessageTypeName::new("sensor_msgs", "Joy"), &reliable(true, 100)).map_err(|e| format!("{e:?}"))?;
         Some(node.create_subscription::<Joy>(&t, None).map_err(|e| format!("{e:?}"))?)
     };
-    // Latched publishers.
-    macro_rules! latched {
-        ($ty:ty, $n:expr, $pkg:expr, $tn:expr) => {{
-            let t = node.create_topic(&name(&r($n))?, MessageTypeName::new($pkg, $tn), &reliable(true, 1)).map_err(|e| format!("{e:?}"))?;
+    // Publishers: latched (reliable, transient-local, depth 1) or volatile (depth 10).
+    macro_rules! publisher {
+        ($ty:ty, $n:expr, $pkg:expr, $tn:expr, $qos:expr) => {{
+            let t = node.create_topic(&name(&r($n))?, MessageTypeName::new($pkg, $tn), &$qos).map_err(|e| format!("{e:?}"))?;
             node.create_publisher::<$ty>(&t, None).map_err(|e| format!("{e:?}"))?
         }};
+    }
+    macro_rules! latched {
+        ($ty:ty, $n:expr, $pkg:expr, $tn:expr) => {
+            publisher!($ty, $n, $pkg, $tn, reliable(true, 1))
+        };
     }
     let pub_margin = latched!(Marker, "~/margin_mesh", "visualization_msgs", "Marker");
     let pub_tumor = latched!(Marker, "~/tumor_mesh", "visualization_msgs", "Marker");
@@ -216,14 +221,8 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
     let pub_status = latched!(Status, "~/status", "safemargin", "Status");
     // Live clearance of the tool tip, at the kinematics rate once a margin exists, only
     // while someone listens (RustDDS would keep thousands of unread samples).
-    macro_rules! volatile {
-        ($ty:ty, $n:expr, $pkg:expr, $tn:expr) => {{
-            let t = node.create_topic(&name(&r($n))?, MessageTypeName::new($pkg, $tn), &reliable(false, 10)).map_err(|e| format!("{e:?}"))?;
-            node.create_publisher::<$ty>(&t, None).map_err(|e| format!("{e:?}"))?
-        }};
-    }
-    let pub_clearance = volatile!(ToolClearance, "~/tool_clearance", "safemargin", "ToolClearance");
-    let pub_tool = volatile!(Marker, "~/tool_marker", "visualization_msgs", "Marker");
+    let pub_clearance = publisher!(ToolClearance, "~/tool_clearance", "safemargin", "ToolClearance", reliable(false, 10));
+    let pub_tool = publisher!(Marker, "~/tool_marker", "visualization_msgs", "Marker", reliable(false, 10));
     let tool_topics = [r("~/tool_clearance"), r("~/tool_marker")];
     let mut tool_readers = [0usize; 2];
     // Services.
