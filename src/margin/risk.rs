@@ -209,9 +209,10 @@ impl std::fmt::Display for Criterion {
 /// use safemargin::margin::risk::upper_bound_95;
 /// // 0 of n: 1 − 0.05^(1/n).
 /// assert!((upper_bound_95(0, 1000) - (1.0 - 0.05f64.powf(1.0 / 1000.0))).abs() < 1e-12);
-/// // 200 of 25 000 (0.8 %): the bound is 0.906 %.
+/// // 200 of 25 000 (0.8 %): the bound is 0.899 % (the exact binomial tail, by bisection:
+/// // 0.00899049190).
 /// let u = upper_bound_95(200, 25_000);
-/// assert!(u > 0.0090 && u < 0.0092, "{u}");
+/// assert!((u - 0.008_990_49).abs() < 1e-7, "{u}");
 /// ```
 pub fn upper_bound_95(k: usize, n: usize) -> f64 {
     if n == 0 || k >= n {
