@@ -12,14 +12,10 @@
 #   bench/promise.sh            SEEDS="1 2" bench/promise.sh
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
-# SAFEMARGIN_BIN: measure that binary instead of building this tree.
-[ -n "${SAFEMARGIN_BIN:-}" ] || cargo build --release --quiet --manifest-path "$root/Cargo.toml" --bin safemargin
 out="$root/target/promise"
 seeds="${SEEDS:-1 2 3 4 5}"
-mkdir -p "$out"
-# A copy of the binary: a rebuild while this runs does not change what it measures.
-cp "${SAFEMARGIN_BIN:-$root/target/release/safemargin}" "$out/safemargin"
-bin="$out/safemargin"
+source "$root/bench/lib.sh"
+bench_binary "$out"
 printf 'registration:\n  ensemble_grid_mm: null\n' > "$out/exact.yaml"
 printf 'margin:\n  quantisation_variance: true\n' > "$out/quantisation.yaml"
 real_seg="$root/../shared/data/kidney_phantom/Kidney_Segmentation.seg.nrrd"

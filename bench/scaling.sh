@@ -8,13 +8,9 @@
 #   NRS="1000 5000" SPACINGS="0.8 0.4" bench/scaling.sh
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
-# SAFEMARGIN_BIN: measure that binary instead of building this tree.
-[ -n "${SAFEMARGIN_BIN:-}" ] || cargo build --release --quiet --manifest-path "$root/Cargo.toml" --bin safemargin
 out="$root/target/scaling"
-mkdir -p "$out"
-# A copy of the binary: a rebuild while this runs does not change what it measures.
-cp "${SAFEMARGIN_BIN:-$root/target/release/safemargin}" "$out/safemargin"
-bin="$out/safemargin"
+source "$root/bench/lib.sh"
+bench_binary "$out"
 row() {
   python3 - "$1" "$2" <<'PY'
 import json, sys

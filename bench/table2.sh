@@ -11,14 +11,10 @@
 #   bench/table2.sh            NR=5000 bench/table2.sh   (quicker, noisier)
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
-# SAFEMARGIN_BIN: measure that binary instead of building this tree.
-[ -n "${SAFEMARGIN_BIN:-}" ] || cargo build --release --quiet --manifest-path "$root/Cargo.toml" --bin safemargin
 out="$root/target/table2"
 nr="${NR:-25000}"
-mkdir -p "$out"
-# A copy of the binary: a rebuild while this runs does not change what it measures.
-cp "${SAFEMARGIN_BIN:-$root/target/release/safemargin}" "$out/safemargin"
-bin="$out/safemargin"
+source "$root/bench/lib.sh"
+bench_binary "$out"
 real_seg="$root/../shared/data/kidney_phantom/Kidney_Segmentation.seg.nrrd"
 if [ ! -d "$out/real-case" ]; then
   "$bin" phantom --kidney-from "$real_seg" --kidney-segment "right kidney" --tumor-diameter 25 --out "$out/real-case" >/dev/null

@@ -9,13 +9,9 @@
 #   bench/validate.sh nominal tumors  some scenarios
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
-# SAFEMARGIN_BIN: measure that binary instead of building this tree.
-[ -n "${SAFEMARGIN_BIN:-}" ] || cargo build --release --quiet --manifest-path "$root/Cargo.toml" --bin safemargin
 out="$root/target/validate"
-mkdir -p "$out"
-# A copy of the binary: a rebuild while this runs does not change what it measures.
-cp "${SAFEMARGIN_BIN:-$root/target/release/safemargin}" "$out/safemargin"
-bin="$out/safemargin"
+source "$root/bench/lib.sh"
+bench_binary "$out"
 m="${SURGERIES:-200}"
 names=("$@")
 if [ ${#names[@]} -eq 0 ]; then
