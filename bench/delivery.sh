@@ -30,6 +30,7 @@ out, runs = sys.argv[1], int(sys.argv[2])
 topics = ["registration", "margin_risk", "margin_mesh", "tumor_mesh", "overlay"]
 print(f"| console profile | console | " + " | ".join(f"`~/{t}` s" for t in topics) + " |")
 print("|---|---|" + "---|" * len(topics))
+cancels = []
 for profile in ["console", "default"]:
     res = []
     for i in range(1, runs + 1):
@@ -41,6 +42,13 @@ for profile in ["console", "default"]:
             v = sorted(max(r[who][t]["after_s"], 0.0) for r in res if t in r[who])
             cells.append(" / ".join(f"{x:.2f}" for x in v) if v else "not received")
         print(f"| {profile} | {who} | " + " | ".join(cells) + " |")
+    c = sorted(r["cancel"]["cancel_to_result_s"] for r in res)
+    m = sorted(r["cancel"]["feedback_at_cancel"][2] for r in res)
+    cancels.append(f"| {profile} | " + " / ".join(f"{x:.3f}" for x in c) + " | " + " / ".join(str(x) for x in m) + f" of {res[0]['cancel']['feedback_at_cancel'][3]} |")
 pts = res[0]["early"]["margin_mesh"]["points"], res[0]["early"]["tumor_mesh"]["points"]
 print(f"\nEach cell: the {runs} runs, sorted (s); margin mesh {pts[0]} points, tumor mesh {pts[1]} points; early times are after the reply (arrived before it: 0).")
+print("\nThe action: a goal of Nr 200 000 cancelled once its ensemble runs, from rclpy's cancel request to its cancelled result.\n")
+print("| console profile | cancel → result s | members done at the cancel |")
+print("|---|---|---|")
+print("\n".join(cancels))
 PY

@@ -48,6 +48,8 @@ pub enum RegistrationError {
     EmptyTarget,
     #[error("ICP diverged (non-finite transform)")]
     Diverged,
+    #[error("the ensemble was cancelled")]
+    Cancelled,
     #[error("{0}")]
     Invalid(String),
 }
@@ -61,6 +63,8 @@ pub enum MarginError {
     RoiExhausted { iterations: usize, risk: f64, padding_mm: f64 },
     #[error("margin growth did not reach the tolerance after {iterations} iterations (risk {risk:.4} > {alpha})")]
     NoConvergence { iterations: usize, risk: f64, alpha: f64 },
+    #[error("the margin growth was cancelled after {iterations} iterations")]
+    Cancelled { iterations: usize },
     #[error("{0}")]
     Invalid(String),
 }
@@ -113,6 +117,16 @@ pub enum Error {
     Output(#[from] OutputError),
     #[error(transparent)]
     Bag(#[from] BagError),
+    /// The caller asked to stop ([`crate::pipeline::Progress::cancelled`]).
+    #[error("cancelled")]
+    Cancelled,
+}
+
+impl Error {
+    /// Whether the computation stopped because it was asked to (at any stage).
+    pub fn is_cancelled(&self) -> bool {
+        matches!(self, Error::Cancelled | Error::Registration(RegistrationError::Cancelled) | Error::Margin(MarginError::Cancelled { .. }))
+    }
 }
 
 pub type Result<T, E = Error> = std::result::Result<T, E>;

@@ -9,6 +9,7 @@
 //!        └─ grow (×method)  II-C overall risk, II-D point risk, II-E growth
 //! ```
 
+use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -27,12 +28,36 @@ use crate::registration::{ensemble, register_nominal, Ensemble, IcpMetric, Nomin
 use crate::volume::seg::{SegmentSelector, Segmentation};
 use crate::volume::{Geometry, Mask};
 
-/// Progress reporting hooks (the CLI shows bars; the library default is silent).
+/// Progress reporting hooks (the CLI shows bars; the library default is silent), and the
+/// caller's way to stop a computation: [`Plan::run`] asks [`Progress::cancelled`] after every
+/// ensemble member batch, every growth iteration and between its stages (no step between two
+/// questions takes more than a fraction of a second on the default case), and returns an
+/// error for which [`crate::Error::is_cancelled`] holds.
 pub trait Progress: Sync {
     fn phase(&self, _name: &str, _total: u64) {}
     fn tick(&self) {}
     fn growth(&self, _method: Method, _risk: f64) {}
     fn done(&self) {}
+    /// Whether the caller wants the computation stopped.
+    fn cancelled(&self) -> bool {
+        false
+    }
+}
+
+/// `Err(Cancelled)` once the caller asked to stop.
+pub fn check_cancelled(progress: &dyn Progress) -> Result<()> {
+    if progress.cancelled() {
+        return Err(crate::Error::Cancelled);
+    }
+    Ok(())
+}
+
+fn go_on(progress: &dyn Progress) -> ControlFlow<()> {
+    if progress.cancelled() {
+        ControlFlow::Break(())
+    } else {
+        ControlFlow::Continue(())
+    }
 }
 
 impl Progress for () {}
@@ -351,8 +376,12 @@ impl Plan {
             _ => None,
         };
         let calibration = grid.as_ref().map_or(0, |_| reg.ensemble_grid_calibration.min(opts.n_registrations));
+        check_cancelled(progress)?;
         progress.phase("ensemble", (opts.n_registrations + calibration) as u64);
-        let tick = || progress.tick();
+        let tick = || {
+            progress.tick();
+            go_on(progress)
+        };
         let (ensemble, grid_calibration) = match &grid {
             Some(g) => {
                 let raw = ensemble::run(&swab_image, g, &opts, icp, nominal.fit.rmse_mm, seed, true, Some(&tick))?;
@@ -376,10 +405,12 @@ impl Plan {
         let t0 = Instant::now();
         let (target, target_points) = self.target()?;
         timings.target_s = t0.elapsed().as_secs_f64();
+        check_cancelled(progress)?;
 
         let t = Instant::now();
         let nominal = self.register(target.as_ref())?;
         timings.nominal_registration_s = t.elapsed().as_secs_f64();
+        check_cancelled(progress)?;
 
         let t = Instant::now();
         let EnsembleRun { ensemble: ens, grid_calibration, noise } = self.ensemble(target.as_ref(), &nominal, progress)?;
@@ -391,6 +422,7 @@ impl Plan {
         let exclude = self.config.margin.exclude_wrong_fits;
         let model = risk_model(&ens, exclude, grid.spacing_mm, self.config.margin.quantisation_variance);
         timings.distance_fields_s = t.elapsed().as_secs_f64();
+        check_cancelled(progress)?;
 
         let methods: &[Method] = match self.config.margin.methods {
             Methods::Variable => &[Method::Variable],
@@ -404,7 +436,11 @@ impl Plan {
         for &m in methods {
             let t = Instant::now();
             progress.phase(&format!("{m} margin"), 0);
-            let cb = |r: f64| progress.growth(m, r);
+            check_cancelled(progress)?;
+            let cb = |r: f64| {
+                progress.growth(m, r);
+                go_on(progress)
+            };
             margins.push(grow_with(&roi, &model, m, &opts, Some(&cb), &cache)?);
             progress.done();
             timings.growth_s.push((m, t.elapsed().as_secs_f64()));
@@ -439,5 +475,61 @@ impl Plan {
             noise,
         };
         Ok(PlanResult { nominal, ensemble: ens, registration, roi, model, margins, timings })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::phantom::{simulate_swab, SwabOptions};
+    use std::sync::atomic::{AtomicU64, Ordering};
+
+    /// Asks to stop after `ticks` ensemble members, or at growth iteration `iterations`.
+    struct StopAt {
+        ticks: u64,
+        iterations: u64,
+        ticked: AtomicU64,
+        grown: AtomicU64,
+    }
+    impl Progress for StopAt {
+        fn tick(&self) {
+            self.ticked.fetch_add(1, Ordering::Relaxed);
+        }
+        fn growth(&self, _m: Method, _r: f64) {
+            self.grown.fetch_add(1, Ordering::Relaxed);
+        }
+        fn cancelled(&self) -> bool {
+            self.ticked.load(Ordering::Relaxed) >= self.ticks || self.grown.load(Ordering::Relaxed) >= self.iterations
+        }
+    }
+
+    /// A cancel stops the ensemble within a few of its batches (not after all Nr members) and
+    /// the growth at the iteration it was asked in; the error says cancelled; without a
+    /// cancel the same plan completes.
+    #[test]
+    fn a_cancel_stops_the_ensemble_and_the_growth_where_it_was_asked() {
+        let case = Case::phantom(&TumorPlacement::default(), 1, Config::default().surface.smoothing_iterations).unwrap();
+        let swab = simulate_swab(&case.surface, &SwabOptions::default(), 1).unwrap();
+        let mut config = Config::default();
+        config.ensemble.n_registrations = 2000;
+        config.margin.alpha = 0.05;
+        config.margin.methods = Methods::Variable;
+        let plan = Plan { case, swab_robot: swab.points_robot, guess: swab.initial_guess, config, truth: None };
+        let run = |ticks, iterations| {
+            let p = StopAt { ticks, iterations, ticked: AtomicU64::new(0), grown: AtomicU64::new(0) };
+            let r = plan.run(&p);
+            (r, p.ticked.into_inner(), p.grown.into_inner())
+        };
+        let (r, ticked, grown) = run(100, u64::MAX);
+        assert!(r.as_ref().is_err_and(|e| e.is_cancelled()), "{:?}", r.err());
+        // Every thread finishes the batch of 32 it is in, and may start one more.
+        assert!((100..100 + 4 * 32 * rayon::current_num_threads() as u64).contains(&ticked) && grown == 0, "{ticked} members, {grown} iterations");
+        let (r, ticked, grown) = run(u64::MAX, 3);
+        assert!(matches!(r, Err(crate::Error::Margin(crate::error::MarginError::Cancelled { iterations: 2 }))), "{:?}", r.err());
+        assert_eq!((ticked, grown), (2250, 3), "the whole ensemble (2000 + 250 exact), three iterations");
+        let (r, _, grown) = run(u64::MAX, u64::MAX);
+        let r = r.unwrap();
+        assert_eq!(grown as usize, r.margins[0].log.len());
+        assert!(r.margins[0].risk_upper <= 0.05);
     }
 }

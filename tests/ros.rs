@@ -416,4 +416,33 @@ fn a_real_rclpy_graph_on_fastdds_swabs_computes_and_receives_every_output() {
         assert_eq!(tf[0][3], reg["translation"], "{who}: /tf_static carries ~/registration");
         assert_eq!(m["stamp_sec"], 1000, "{who}: stamped from the simulated clock");
     }
+    // The ComputeMargin action from rclpy's ActionClient: feedback through the stages in
+    // order, with progress that never goes back, ending with the whole ensemble and a risk
+    // within α; the result is the service's.
+    let a = &r["action"];
+    assert_eq!((a["accepted"].as_bool(), a["status"].as_i64()), (Some(true), Some(4)), "SUCCEEDED: {a}");
+    let res = &a["result"];
+    assert!(res["success"] == true && res["message"].as_str().unwrap().contains("Nr 2000") && res["overall_risk_upper"].as_f64().unwrap() <= alpha, "{res}");
+    let fb = a["feedback"].as_array().unwrap();
+    let stages = ["registration", "ensemble", "variable margin", "surfaces"];
+    let order: Vec<usize> = fb.iter().map(|f| stages.iter().position(|s| f[0] == *s).unwrap_or_else(|| panic!("unknown stage in {f}"))).collect();
+    assert!(order.windows(2).all(|w| w[0] <= w[1]) && order.contains(&1), "stages out of order: {fb:?}");
+    let progress: Vec<f64> = fb.iter().map(|f| f[1].as_f64().unwrap()).collect();
+    assert!(progress.windows(2).all(|w| w[0] <= w[1]) && progress.iter().all(|p| (0.0..=1.0).contains(p)), "{progress:?}");
+    let last = fb.last().unwrap();
+    assert_eq!((last[2].as_u64(), last[3].as_u64()), (Some(2250), Some(2250)), "Nr 2000 and 250 exact: {last}");
+    assert!(last[4].as_u64().unwrap() > 0 && last[5].as_f64().unwrap() <= alpha, "{last}");
+    // Cancelled once the ensemble ran: CANCELED, and the ensemble stopped far short of its
+    // 200 250 members (running to the end would take about a minute).
+    let c = &r["cancel"];
+    assert_eq!((c["return_code"].as_i64(), c["canceling"].clone()), (Some(0), serde_json::json!([c["goal"]])), "{c}");
+    assert_eq!((c["status"].as_i64(), c["result"]["success"].as_bool(), c["result"]["message"].as_str()), (Some(5), Some(false), Some("cancelled")), "CANCELED: {c}");
+    let (at, end) = (&c["feedback_at_cancel"], &c["feedback_last"]);
+    assert_eq!((at[0].as_str(), at[3].as_u64()), (Some("ensemble"), Some(200_250)), "{c}");
+    assert!(end[2].as_u64().unwrap() < 50_000, "the ensemble went on after the cancel: {c}");
+    eprintln!("action cancel → cancelled result {:.3} s (bench/delivery.sh measures it)", c["cancel_to_result_s"]);
+    // A goal the service would refuse: accepted, then ABORTED with the reason.
+    let f = &r["refused"];
+    assert_eq!((f["accepted"].as_bool(), f["status"].as_i64()), (Some(true), Some(6)), "{f}");
+    assert!(f["result"]["message"].as_str().unwrap().contains("at least 20"), "{f}");
 }

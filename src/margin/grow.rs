@@ -4,6 +4,7 @@
 //! voxel) of the shell, ranked by point risk (II-D; variable margin) or by Euclidean distance
 //! (uniform margin), into the margin and update the shell incrementally.
 
+use std::ops::ControlFlow;
 use std::sync::atomic::{AtomicU64, AtomicU8, Ordering};
 use std::time::Instant;
 
@@ -208,13 +209,15 @@ struct Entry {
     at_risk: bool,
 }
 
-/// Grow a margin by `method` until the overall risk under `model` is at most α.
+/// Grow a margin by `method` until the overall risk under `model` is at most α. `progress`
+/// sees each iteration's overall risk; a `Break` stops the growth with
+/// [`MarginError::Cancelled`].
 ///
 /// The overall risk is evaluated incrementally and exactly: a member that hit a shell voxel
 /// still hits while that voxel stays in the shell; a member that hit nothing can only hit
 /// the voxels added since; only members whose hit voxel moved into the margin rescan the
 /// whole shell (sorted by distance to the tumor, stopping at the member's reach).
-pub fn grow(roi: &Roi, model: &RiskModel, method: Method, opts: &GrowOptions, progress: Option<&(dyn Fn(f64) + Sync)>) -> Result<GrowResult, MarginError> {
+pub fn grow(roi: &Roi, model: &RiskModel, method: Method, opts: &GrowOptions, progress: Option<&(dyn Fn(f64) -> ControlFlow<()> + Sync)>) -> Result<GrowResult, MarginError> {
     grow_with(roi, model, method, opts, progress, &GrowCache::new(roi, opts))
 }
 
@@ -248,7 +251,7 @@ impl GrowCache {
 }
 
 /// [`grow`] with a cache shared with other growths under the same model.
-pub fn grow_with(roi: &Roi, model: &RiskModel, method: Method, opts: &GrowOptions, progress: Option<&(dyn Fn(f64) + Sync)>, cache: &GrowCache) -> Result<GrowResult, MarginError> {
+pub fn grow_with(roi: &Roi, model: &RiskModel, method: Method, opts: &GrowOptions, progress: Option<&(dyn Fn(f64) -> ControlFlow<()> + Sync)>, cache: &GrowCache) -> Result<GrowResult, MarginError> {
     if cache.rule != opts.nearest_rule || cache.criterion != opts.criterion || cache.keys.len() != roi.tumor.len() {
         return Err(MarginError::Invalid("a growth cache was made for another rule, criterion or grid".into()));
     }
@@ -357,8 +360,9 @@ pub fn grow_with(roi: &Roi, model: &RiskModel, method: Method, opts: &GrowOption
         let risk = hits as f64 / n as f64;
         let upper = upper_bound_95(hits, n);
         let mut row = IterationLog { iteration, shell_voxels: shell.len(), margin_voxels, risk, risk_upper: upper, moved: 0 };
-        if let Some(p) = progress {
-            p(risk);
+        // The caller sees each iteration's risk and may stop the growth (a few ms each).
+        if progress.is_some_and(|p| p(risk).is_break()) {
+            return Err(MarginError::Cancelled { iterations: iteration });
         }
         let done = if opts.stop_on_upper_bound { upper <= opts.alpha } else { risk <= opts.alpha };
         if done {

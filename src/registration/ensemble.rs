@@ -9,6 +9,7 @@
 
 use std::io::Write;
 use std::path::Path;
+use std::ops::ControlFlow;
 
 use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, Normal};
@@ -184,14 +185,22 @@ pub fn run<T: Target + ?Sized>(
     nominal_rmse_mm: f64,
     seed: u64,
     parallel: bool,
-    progress: Option<&(dyn Fn() + Sync)>,
+    progress: Option<&(dyn Fn() -> ControlFlow<()> + Sync)>,
 ) -> Result<Ensemble, RegistrationError> {
     let center = super::centroid(swab_image);
     let expected = (nominal_rmse_mm.powi(2) + opts.noise_sd_mm.powi(2)).sqrt();
+    // `progress` is called once per finished member; a `Break` stops the ensemble before
+    // its next batch of LOCKSTEP members (a fraction of a millisecond each).
+    let stop = std::sync::atomic::AtomicBool::new(false);
     let batch = |indices: &[usize]| {
+        if stop.load(std::sync::atomic::Ordering::Relaxed) {
+            return vec![Err(RegistrationError::Cancelled)];
+        }
         let r = run_members(indices, swab_image, &center, target, opts, icp_opts, seed, expected);
         if let Some(p) = progress {
-            indices.iter().for_each(|_| p());
+            if indices.iter().fold(false, |b, _| p().is_break() || b) {
+                stop.store(true, std::sync::atomic::Ordering::Relaxed);
+            }
         }
         r
     };
@@ -201,6 +210,9 @@ pub fn run<T: Target + ?Sized>(
     } else {
         indices.chunks(LOCKSTEP).flat_map(batch).collect()
     };
+    if stop.into_inner() {
+        return Err(RegistrationError::Cancelled);
+    }
     Ok(Ensemble { members: members? })
 }
 

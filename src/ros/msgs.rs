@@ -265,6 +265,22 @@ pub struct ComputeMarginResponse {
     pub elapsed_s: f64,
 }
 
+/// `safemargin/action/ComputeMargin` goal: the service's request.
+pub type ComputeMarginGoal = ComputeMarginRequest;
+/// `safemargin/action/ComputeMargin` result: the service's response.
+pub type ComputeMarginResult = ComputeMarginResponse;
+
+/// `safemargin/action/ComputeMargin` feedback.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct ComputeMarginFeedback {
+    pub stage: String,
+    pub progress: f32,
+    pub members_done: u32,
+    pub members_total: u32,
+    pub iterations: u32,
+    pub current_risk: f64,
+}
+
 /// `std_srvs/srv/Trigger` request (an empty ROS message carries one dummy byte).
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 pub struct TriggerRequest {
@@ -455,8 +471,14 @@ mod tests {
         let (req, resp) = srv.split_once("\n---\n").unwrap();
         assert_eq!(serde_fields::<ComputeMarginRequest>(), fields(req));
         assert_eq!(serde_fields::<ComputeMarginResponse>(), fields(resp));
+        let action = read("action/ComputeMargin.action");
+        let parts: Vec<&str> = action.split("\n---\n").collect();
+        assert_eq!(parts.len(), 3, "goal, result, feedback");
+        assert_eq!(serde_fields::<ComputeMarginGoal>(), fields(parts[0]));
+        assert_eq!(serde_fields::<ComputeMarginResult>(), fields(parts[1]));
+        assert_eq!(serde_fields::<ComputeMarginFeedback>(), fields(parts[2]));
         let cmake = read("CMakeLists.txt");
-        for f in ["msg/MarginRisk.msg", "msg/Status.msg", "msg/ToolClearance.msg", "srv/ComputeMargin.srv"] {
+        for f in ["msg/MarginRisk.msg", "msg/Status.msg", "msg/ToolClearance.msg", "srv/ComputeMargin.srv", "action/ComputeMargin.action"] {
             assert!(cmake.contains(f), "CMakeLists.txt must generate {f}");
         }
     }

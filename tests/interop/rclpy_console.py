@@ -118,6 +118,59 @@ def summary(got, since):
     return out
 
 
+def action_checks(node, ns, wait):
+    """The computation as a ROS 2 action, from rclpy's ActionClient: a goal with feedback
+    run to its result; a long goal cancelled once its ensemble runs (how long from the
+    cancel request to the cancelled result); a goal the service would refuse."""
+    from rclpy.action import ActionClient
+    from safemargin.action import ComputeMargin as Action
+
+    ac = ActionClient(node, Action, f"{ns}/compute_margin")
+    if not ac.wait_for_server(timeout_sec=30.0):
+        raise SystemExit("action server not found")
+    out = {}
+
+    def send(goal, feedback):
+        # current_risk is NaN before the growth: null in JSON.
+        keep = lambda m: feedback.append([time.monotonic(), m.feedback.stage, m.feedback.progress, m.feedback.members_done, m.feedback.members_total, m.feedback.iterations, None if m.feedback.current_risk != m.feedback.current_risk else m.feedback.current_risk])
+        return wait(ac.send_goal_async(goal, feedback_callback=keep))
+
+    def result(r):
+        return {"success": r.success, "message": r.message, "overall_risk": r.overall_risk, "overall_risk_upper": r.overall_risk_upper, "elapsed_s": r.elapsed_s}
+
+    # Every field 0 / "": the node's parameters as set (α 0.05, Nr 2000, variable).
+    fb = []
+    gh = send(Action.Goal(), fb)
+    res = wait(gh.get_result_async(), 300.0)
+    out["action"] = {"accepted": gh.accepted, "status": res.status, "result": result(res.result), "feedback": [f[1:] for f in fb]}
+    # A goal that would take a minute (Nr 200 000), cancelled once the ensemble runs.
+    fb = []
+    gh = send(Action.Goal(risk_tolerance=0.01, n_registrations=200000, method="both"), fb)
+    end = time.monotonic() + 60.0
+    while not any(f[3] > 0 for f in fb) and time.monotonic() < end:
+        time.sleep(0.01)
+    asked = time.monotonic()
+    at_cancel = fb[-1][1:] if fb else None
+    cancel = wait(gh.cancel_goal_async())
+    res = wait(gh.get_result_async(), 120.0)
+    out["cancel"] = {
+        "accepted": gh.accepted,
+        "return_code": cancel.return_code,
+        "canceling": [bytes(g.goal_id.uuid).hex() for g in cancel.goals_canceling],
+        "goal": bytes(gh.goal_id.uuid).hex(),
+        "status": res.status,
+        "result": result(res.result),
+        "cancel_to_result_s": time.monotonic() - asked,
+        "feedback_at_cancel": at_cancel,
+        "feedback_last": fb[-1][1:] if fb else None,
+    }
+    # A goal the service would refuse (α·Nr < 20): accepted, aborted with the reason.
+    gh = send(Action.Goal(risk_tolerance=0.01, n_registrations=100), [])
+    res = wait(gh.get_result_async())
+    out["refused"] = {"accepted": gh.accepted, "status": res.status, "result": result(res.result)}
+    return out
+
+
 def main():
     bag, ns = sys.argv[1], sys.argv[2].rstrip("/")
     rclpy.init()
@@ -242,6 +295,7 @@ def main():
     ex.add_node(late)
     late.wait_for(["margin_mesh", "tumor_mesh", "overlay", "margin_risk", "registration", "swab", "status", "/tf_static"], 60.0)
     out["late"] = summary(late.decoded(), joined)
+    out.update(action_checks(dvrk, ns, wait))
     print(json.dumps(out), flush=True)
     # Skip rclpy's teardown (it can abort while the executor's threads still spin).
     import os

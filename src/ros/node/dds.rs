@@ -4,8 +4,11 @@ use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
 use ros2_client::{
+    action::{ActionServerQosPolicies, CancelGoalResponse, GetResultResponse, GoalId, GoalStatusEnum, SendGoalResponse},
+    action_msgs::CancelGoalResponseEnum,
+    builtin_interfaces::Time as RosTime,
     qos::{Durability, History, WhenFull},
-    Context, ContextOptions, MessageTypeName, Name, NodeName, NodeOptions, QosProfile, ServiceMapping, ServiceTypeName,
+    ActionTypeName, Context, ContextOptions, MessageTypeName, Name, NodeName, NodeOptions, QosProfile, ServiceMapping, ServiceTypeName,
 };
 
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -13,7 +16,8 @@ use std::sync::{Arc, Mutex};
 
 use ros2_client::ParameterValue;
 
-use super::{NodeCore, RunOptions};
+use super::action::{cancel_goal_info, Goals};
+use super::{JobEnd, NodeCore, RunOptions};
 use crate::ros::params::{flat_parameters, with_runtime_parameter, NodeParams};
 use crate::bag::read_bag;
 use crate::ros::msgs::*;
@@ -21,7 +25,7 @@ use crate::ros::msgs::*;
 macro_rules! impl_message {
     ($($t:ty),*) => { $(impl ros2_client::Message for $t {})* };
 }
-impl_message!(ToolClearance, PoseStamped, PointStamped, Joy, Marker, MarkerArray, MarginRisk, Status, TransformStamped, TFMessage, Clock, PointCloud2, ComputeMarginRequest, ComputeMarginResponse, TriggerRequest, TriggerResponse);
+impl_message!(ToolClearance, PoseStamped, PointStamped, Joy, Marker, MarkerArray, MarginRisk, Status, TransformStamped, TFMessage, Clock, PointCloud2, ComputeMarginRequest, ComputeMarginResponse, ComputeMarginFeedback, TriggerRequest, TriggerResponse);
 
 pub fn reliable(transient_local: bool, depth: usize) -> QosProfile {
     QosProfile::publisher_default()
@@ -236,6 +240,15 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
     let mut srv_stop = server!(TriggerRequest, TriggerResponse, "~/stop_swab", "std_srvs", "Trigger");
     let mut srv_clear = server!(TriggerRequest, TriggerResponse, "~/clear_swab", "std_srvs", "Trigger");
     let mut srv_compute = server!(ComputeMarginRequest, ComputeMarginResponse, "~/compute_margin", "safemargin", "ComputeMargin");
+    // The same computation as an action (safemargin/action/ComputeMargin, beside the
+    // service under the same name): progress as feedback, cancel. rclpy's QoS: services
+    // reliable, feedback reliable and volatile, statuses latched.
+    let action_qos = ActionServerQosPolicies { goal_service: sq.clone(), result_service: sq.clone(), cancel_service: sq.clone(), feedback_publisher: reliable(false, 10), status_publisher: reliable(true, 1) };
+    let mut action = node
+        .create_action_server::<ComputeMarginGoal, ComputeMarginResult, ComputeMarginFeedback>(mapping, &name(&r("~/compute_margin"))?, &ActionTypeName::new("safemargin", "ComputeMargin"), action_qos)
+        .map_err(|e| format!("action server: {e:?}"))?;
+    let mut goals = Goals::default();
+    let mut last_feedback = Instant::now();
     // The loop sleeps in epoll until a reader or a service has data (RustDDS signals each new
     // sample; `take` and `receive_request` drain that signal before they read, so a sample
     // that arrives after the last empty read always wakes the loop), or until the next timed
@@ -253,6 +266,9 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
             reg.register(srv, Token(2 + k), Interest::READABLE).map_err(err)?;
         }
         reg.register(&mut srv_compute, Token(5), Interest::READABLE).map_err(err)?;
+        reg.register(action.goal_server(), Token(6), Interest::READABLE).map_err(err)?;
+        reg.register(action.cancel_server(), Token(7), Interest::READABLE).map_err(err)?;
+        reg.register(action.result_server(), Token(8), Interest::READABLE).map_err(err)?;
     }
     let mut events = mio::Events::with_capacity(64);
 
@@ -270,7 +286,12 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
     let cp_name = r(&p.measured_cp_topic);
     let gate_name = (!p.gate_topic.is_empty()).then(|| r(&p.gate_topic));
 
-    let mut pending_compute: Option<ros2_client::RmwRequestId> = None;
+    // Who waits for the running computation: a service request or an action goal.
+    enum Pending {
+        Service(ros2_client::RmwRequestId),
+        Goal(GoalId),
+    }
+    let mut pending_compute: Option<Pending> = None;
     let mut last_status: Option<Status> = None;
     let mut last_swab_pub = Instant::now() - Duration::from_secs(10);
     let mut swab_published = usize::MAX;
@@ -401,7 +422,7 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
                         continue;
                     }
                     match core.start_compute(&req, clock!()) {
-                        Ok(()) => pending_compute = Some(id),
+                        Ok(()) => pending_compute = Some(Pending::Service(id)),
                         Err(resp) => {
                             tracing::warn!("compute refused: {}", resp.message);
                             let _ = srv_compute.send_response(id, resp);
@@ -415,25 +436,141 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
                 }
             }
         }
-        if let Some(result) = core.poll_compute() {
-            let resp = match result {
-                Ok(out) => {
+        // Action goals: each is accepted; one the service would refuse ends at once,
+        // aborted with the reason as its result's message (a goal response carries none).
+        let mut statuses_changed = false;
+        loop {
+            match action.receive_goal() {
+                Ok(Some((id, req))) => {
+                    busy = true;
+                    let now = clock!();
+                    if let Err(e) = action.send_goal_response(id, SendGoalResponse { accepted: true, stamp: RosTime::from_nanos(now) }) {
+                        tracing::warn!("goal response failed: {e:?}");
+                        continue;
+                    }
+                    let refused = if pending_compute.is_some() {
+                        Err(ComputeMarginResponse { success: false, message: "a computation is already running; wait for its result or cancel it".into(), ..Default::default() })
+                    } else {
+                        core.start_compute(&req.goal, now)
+                    };
+                    match refused {
+                        Ok(()) => {
+                            tracing::info!("goal {:?} executing", req.goal_id);
+                            pending_compute = Some(Pending::Goal(req.goal_id));
+                            goals.add(req.goal_id, now, GoalStatusEnum::Executing, None);
+                            last_feedback = Instant::now() - Duration::from_secs(1);
+                        }
+                        Err(resp) => {
+                            tracing::warn!("goal {:?} aborted: {}", req.goal_id, resp.message);
+                            goals.add(req.goal_id, now, GoalStatusEnum::Aborted, Some(resp));
+                        }
+                    }
+                    statuses_changed = true;
+                }
+                Ok(None) => break,
+                Err(e) => {
+                    core.malformed += 1;
+                    tracing::warn!("malformed goal request: {e:?}");
+                }
+            }
+        }
+        loop {
+            match action.receive_cancel_request() {
+                Ok(Some((id, req))) => {
+                    busy = true;
+                    let resp = match cancel_goal_info(&req).map(|info| goals.cancel(&info)) {
+                        Ok(Ok(canceling)) => {
+                            // Only one goal executes at a time: the computation's.
+                            if matches!(&pending_compute, Some(Pending::Goal(g)) if canceling.iter().any(|i| i.goal_id == *g)) {
+                                core.cancel_compute();
+                            }
+                            statuses_changed = true;
+                            CancelGoalResponse { return_code: CancelGoalResponseEnum::None, goals_canceling: canceling }
+                        }
+                        Ok(Err(code)) => CancelGoalResponse { return_code: code, goals_canceling: Vec::new() },
+                        Err(e) => {
+                            tracing::warn!("unreadable cancel request: {e}");
+                            CancelGoalResponse { return_code: CancelGoalResponseEnum::Rejected, goals_canceling: Vec::new() }
+                        }
+                    };
+                    if let Err(e) = action.send_cancel_response(id, resp) {
+                        tracing::warn!("cancel response failed: {e:?}");
+                    }
+                }
+                Ok(None) => break,
+                Err(e) => {
+                    core.malformed += 1;
+                    tracing::warn!("malformed cancel request: {e:?}");
+                }
+            }
+        }
+        loop {
+            match action.receive_result_request() {
+                Ok(Some((id, req))) => {
+                    busy = true;
+                    match goals.get_mut(&req.goal_id) {
+                        Some(g) => match &g.result {
+                            Some(result) => {
+                                let _ = action.send_result(id, GetResultResponse { status: g.status, result: result.clone() });
+                            }
+                            None => g.waiting.push(id),
+                        },
+                        None => {
+                            let _ = action.send_result(id, GetResultResponse { status: GoalStatusEnum::Unknown, result: ComputeMarginResult { success: false, message: "unknown goal".into(), ..Default::default() } });
+                        }
+                    }
+                }
+                Ok(None) => break,
+                Err(e) => {
+                    core.malformed += 1;
+                    tracing::warn!("malformed result request: {e:?}");
+                }
+            }
+        }
+        if let Some(end) = core.poll_compute() {
+            let (resp, status) = match end {
+                JobEnd::Done(out) => {
                     tracing::info!("{}", out.response.message);
                     let response = out.response.clone();
-                    held = Some(out);
+                    held = Some(*out);
                     matched = [usize::MAX; 7]; // publish the new result to every matched reader
                     last_match_check = Instant::now() - Duration::from_secs(10);
-                    response
+                    (response, GoalStatusEnum::Succeeded)
                 }
-                Err(e) => {
+                JobEnd::Cancelled => (ComputeMarginResponse { success: false, message: "cancelled".into(), ..Default::default() }, GoalStatusEnum::Canceled),
+                JobEnd::Failed(e) => {
                     tracing::error!("computation failed: {e}");
-                    ComputeMarginResponse { success: false, message: e, ..Default::default() }
+                    (ComputeMarginResponse { success: false, message: e, ..Default::default() }, GoalStatusEnum::Aborted)
                 }
             };
-            if let Some(id) = pending_compute.take() {
-                if let Err(e) = srv_compute.send_response(id, resp) {
-                    tracing::warn!("compute response failed: {e:?}");
+            match pending_compute.take() {
+                Some(Pending::Service(id)) => {
+                    if let Err(e) = srv_compute.send_response(id, resp) {
+                        tracing::warn!("compute response failed: {e:?}");
+                    }
                 }
+                Some(Pending::Goal(goal)) => {
+                    // The last feedback, then the status, then the result.
+                    let _ = action.send_feedback(goal, core.progress.feedback());
+                    for id in goals.finish(&goal, status, resp.clone()) {
+                        if let Err(e) = action.send_result(id, GetResultResponse { status, result: resp.clone() }) {
+                            tracing::warn!("action result failed: {e:?}");
+                        }
+                    }
+                    tracing::info!("goal {goal:?} ended: {status:?}");
+                    statuses_changed = true;
+                }
+                None => {}
+            }
+        }
+        if statuses_changed {
+            let _ = action.send_goal_statuses(goals.status_array());
+        }
+        // Feedback of the executing goal at ≤ 5 Hz.
+        if let Some(Pending::Goal(goal)) = &pending_compute {
+            if last_feedback.elapsed() >= Duration::from_millis(200) {
+                let _ = action.send_feedback(*goal, core.progress.feedback());
+                last_feedback = Instant::now();
             }
         }
         // Latched results and swab cloud: at ≤ 2 Hz, look for newly matched readers.

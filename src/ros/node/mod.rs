@@ -4,7 +4,7 @@
 //! subscriptions.
 
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::Instant;
@@ -88,11 +88,117 @@ pub fn checked_request(req: &ComputeMarginRequest, p: &NodeParams) -> Result<(f6
     Ok((alpha, nr, methods, seed))
 }
 
-struct Counter(Arc<AtomicU64>);
-impl Progress for Counter {
-    fn tick(&self) {
-        self.0.fetch_add(1, Ordering::Relaxed);
+/// What a running computation has done, shared with the node's loop (the action's feedback,
+/// `~/status`), and the loop's way to stop it ([`JobProgress::cancel`]).
+pub struct JobProgress {
+    stage: std::sync::Mutex<&'static str>,
+    members_done: AtomicU64,
+    members_total: AtomicU64,
+    /// Margins the request grows (1 or 2), and how many have started.
+    methods: u64,
+    methods_started: AtomicU64,
+    iterations: AtomicU64,
+    /// f64 bits: the overall risk after the first and the latest growth iteration.
+    first_risk: AtomicU64,
+    risk: AtomicU64,
+    alpha: f64,
+    cancel: AtomicBool,
+}
+
+impl JobProgress {
+    pub fn new(alpha: f64, methods: Methods) -> Self {
+        let nan = f64::NAN.to_bits();
+        JobProgress {
+            stage: std::sync::Mutex::new("registration"),
+            members_done: AtomicU64::new(0),
+            members_total: AtomicU64::new(0),
+            methods: if methods == Methods::Both { 2 } else { 1 },
+            methods_started: AtomicU64::new(0),
+            iterations: AtomicU64::new(0),
+            first_risk: AtomicU64::new(nan),
+            risk: AtomicU64::new(nan),
+            alpha,
+            cancel: AtomicBool::new(false),
+        }
     }
+
+    /// Ask the computation to stop: it does within a fraction of a second (at its next
+    /// ensemble batch, growth iteration or stage) and ends as cancelled.
+    pub fn cancel(&self) {
+        self.cancel.store(true, Ordering::SeqCst);
+    }
+
+    pub fn is_cancelled(&self) -> bool {
+        self.cancel.load(Ordering::SeqCst)
+    }
+
+    fn set_stage(&self, stage: &'static str) {
+        if let Ok(mut s) = self.stage.lock() {
+            *s = stage;
+        }
+    }
+
+    /// The action's feedback. `progress` is a rough fraction of the whole: registration up
+    /// to 5 %, the ensemble to 80 % (by members), each margin an equal share to 95 % (by the
+    /// logarithm of its risk from the first iteration's down to α), the surfaces the rest.
+    pub fn feedback(&self) -> ComputeMarginFeedback {
+        let stage = self.stage.lock().map(|s| *s).unwrap_or("");
+        let (done, total) = (self.members_done.load(Ordering::Relaxed), self.members_total.load(Ordering::Relaxed));
+        let (r0, r) = (f64::from_bits(self.first_risk.load(Ordering::Relaxed)), f64::from_bits(self.risk.load(Ordering::Relaxed)));
+        let started = self.methods_started.load(Ordering::Relaxed);
+        let progress = match stage {
+            "registration" => 0.0,
+            "ensemble" => 0.05 + 0.75 * done as f64 / total.max(1) as f64,
+            "surfaces" => 0.95,
+            _ => {
+                let g = if r.is_nan() || r0.is_nan() { 0.0 } else if r0 <= self.alpha || r <= self.alpha { 1.0 } else { ((r0 / r).ln() / (r0 / self.alpha).ln()).clamp(0.0, 1.0) };
+                0.8 + 0.15 * ((started.saturating_sub(1)) as f64 + g) / self.methods as f64
+            }
+        };
+        ComputeMarginFeedback {
+            stage: stage.to_string(),
+            progress: progress as f32,
+            members_done: done.min(u32::MAX as u64) as u32,
+            members_total: total.min(u32::MAX as u64) as u32,
+            iterations: self.iterations.load(Ordering::Relaxed).min(u32::MAX as u64) as u32,
+            current_risk: r,
+        }
+    }
+}
+
+impl Progress for JobProgress {
+    fn phase(&self, name: &str, total: u64) {
+        if name == "ensemble" {
+            self.members_total.store(total, Ordering::Relaxed);
+            self.set_stage("ensemble");
+        } else if name.ends_with("margin") {
+            self.methods_started.fetch_add(1, Ordering::Relaxed);
+            self.iterations.store(0, Ordering::Relaxed);
+            self.first_risk.store(f64::NAN.to_bits(), Ordering::Relaxed);
+            self.risk.store(f64::NAN.to_bits(), Ordering::Relaxed);
+            self.set_stage(if name.starts_with("uniform") { "uniform margin" } else { "variable margin" });
+        }
+    }
+    fn tick(&self) {
+        self.members_done.fetch_add(1, Ordering::Relaxed);
+    }
+    fn growth(&self, _method: crate::margin::grow::Method, risk: f64) {
+        if self.iterations.fetch_add(1, Ordering::Relaxed) == 0 {
+            self.first_risk.store(risk.to_bits(), Ordering::Relaxed);
+        }
+        self.risk.store(risk.to_bits(), Ordering::Relaxed);
+    }
+    fn cancelled(&self) -> bool {
+        self.is_cancelled()
+    }
+}
+
+/// How a computation ended.
+pub enum JobEnd {
+    Done(Box<ComputeOutputs>),
+    Failed(String),
+    /// Stopped on request ([`JobProgress::cancel`]).
+    Cancelled,
 }
 
 /// The service's success message: the summary, then every note the planning report would
@@ -120,8 +226,9 @@ pub struct Job {
     pub stamp_ns: i64,
 }
 
-/// Run one computation (on a worker thread).
-pub fn compute(base: &PlanBase, job: Job, progress: Arc<AtomicU64>) -> Result<ComputeOutputs, String> {
+/// Run one computation (on a worker thread). A cancel through `progress` ends it with
+/// `Err("cancelled")`.
+pub fn compute(base: &PlanBase, job: Job, progress: &JobProgress) -> Result<ComputeOutputs, String> {
     let Job { swab_robot, alpha, nr, methods, seed, frame, image_frame, stamp_ns } = job;
     let (frame, image_frame) = (frame.as_str(), image_frame.as_str());
     let start = Instant::now();
@@ -133,11 +240,16 @@ pub fn compute(base: &PlanBase, job: Job, progress: Arc<AtomicU64>) -> Result<Co
     config.validate().map_err(|e| e.to_string())?;
     let swab_copy = swab_robot.clone();
     let plan = Plan { case: base.case.clone(), swab_robot, guess: base.guess, config: config.clone(), truth: None };
-    let result = plan.run(&Counter(progress)).map_err(|e| e.to_string())?;
+    let result = plan.run(progress).map_err(|e| e.to_string())?;
+    let cancelled = || if progress.is_cancelled() { Err("cancelled".to_string()) } else { Ok(()) };
+    cancelled()?;
+    progress.set_stage("surfaces");
     // The console is shown the first margin: its full surface (for the metrics) and the
     // lighter console meshes (what goes over the network).
     let full = crate::report::surfaces_of(&result, &config, 1).map_err(|e| e.to_string())?;
+    cancelled()?;
     let console = crate::report::console_meshes(&result, &full, &config).ok_or("no margin computed")?;
+    cancelled()?;
     let robot_from_image = result.nominal.image_from_robot.inverse();
     let clearance = Arc::new(crate::mesh::clearance::Clearance::new(&full.margins.first().ok_or("no margin computed")?.0.mesh, &full.tumor, result.nominal.image_from_robot)?);
     let elapsed = start.elapsed().as_secs_f64();
@@ -216,9 +328,9 @@ pub struct NodeCore {
     pub malformed: u64,
     /// Kinematics samples received (valid, rejected or malformed) since start.
     pub received: u64,
-    pub progress: Arc<AtomicU64>,
+    /// The running (or last) computation's progress and cancel flag.
+    pub progress: Arc<JobProgress>,
     pub job: Option<JoinHandle<Result<ComputeOutputs, String>>>,
-    pub job_nr: usize,
     pub last_frame: String,
 }
 
@@ -249,7 +361,8 @@ impl NodeCore {
             }
         };
         let last_frame = recorder.frame().unwrap_or("").to_string();
-        Self { params, recorder, journal, plan, state, message, malformed: 0, received: 0, progress: Arc::new(AtomicU64::new(0)), job: None, job_nr: 0, last_frame }
+        let progress = Arc::new(JobProgress::new(params.risk_tolerance, Methods::Variable));
+        Self { params, recorder, journal, plan, state, message, malformed: 0, received: 0, progress, job: None, last_frame }
     }
 
     pub fn on_pose(&mut self, msg: &PoseStamped) -> Verdict {
@@ -316,43 +429,61 @@ impl NodeCore {
         let swab_robot = self.recorder.points().to_vec();
         let frame = if self.params.frame_id.is_empty() { self.recorder.frame().unwrap_or(&self.last_frame).to_string() } else { self.params.frame_id.clone() };
         let image_frame = self.params.image_frame.clone();
-        self.progress.store(0, Ordering::Relaxed);
-        let progress = self.progress.clone();
-        self.job_nr = nr;
+        let progress = Arc::new(JobProgress::new(alpha, methods));
+        self.progress = progress.clone();
         self.state = "computing";
         tracing::info!("computing ({methods:?}) from {n} swab points, Nr {nr}, alpha {alpha}");
         self.job = Some(std::thread::spawn(move || {
-            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| compute(&base, Job { swab_robot, alpha, nr, methods, seed, frame, image_frame, stamp_ns }, progress)))
+            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| compute(&base, Job { swab_robot, alpha, nr, methods, seed, frame, image_frame, stamp_ns }, &progress)))
                 .unwrap_or_else(|_| Err("internal error during the computation".into()))
         }));
         Ok(())
     }
 
+    /// Ask the running computation, if any, to stop; it ends as [`JobEnd::Cancelled`].
+    pub fn cancel_compute(&self) -> bool {
+        if self.job.is_some() {
+            self.progress.cancel();
+            tracing::info!("cancelling the computation");
+        }
+        self.job.is_some()
+    }
+
     /// The finished computation, if any.
-    pub fn poll_compute(&mut self) -> Option<Result<ComputeOutputs, String>> {
+    pub fn poll_compute(&mut self) -> Option<JobEnd> {
         if self.job.as_ref().is_some_and(|j| j.is_finished()) {
             let j = self.job.take()?;
             let r = j.join().unwrap_or_else(|_| Err("computation thread failed".into()));
-            match &r {
-                Ok(_) => {
+            let end = match r {
+                Ok(out) => {
                     self.state = "done";
                     self.message.clear();
+                    JobEnd::Done(Box::new(out))
+                }
+                // A computation that stopped after a cancel was asked is cancelled, whatever
+                // stage it stopped in; one that finished all the same is done.
+                Err(_) if self.progress.is_cancelled() => {
+                    self.state = "idle";
+                    self.message = "computation cancelled".into();
+                    tracing::info!("computation cancelled");
+                    JobEnd::Cancelled
                 }
                 Err(e) => {
                     self.state = "error";
                     self.message = e.clone();
+                    JobEnd::Failed(e)
                 }
-            }
+            };
             if self.recorder.is_recording() {
                 self.state = "recording";
             }
-            return Some(r);
+            return Some(end);
         }
         None
     }
 
     pub fn status(&self, stamp_ns: i64) -> Status {
-        let progress = if self.job.is_some() && self.job_nr > 0 { (self.progress.load(Ordering::Relaxed) as f32 / self.job_nr as f32).min(1.0) } else { 0.0 };
+        let progress = if self.job.is_some() { self.progress.feedback().progress } else { 0.0 };
         Status {
             header: convert::header(&self.last_frame, stamp_ns),
             state: self.state.to_string(),
@@ -381,6 +512,7 @@ pub struct RunOptions {
 
 pub mod dds;
 pub mod tools;
+pub mod action;
 
 #[cfg(test)]
 mod tests {
@@ -399,7 +531,7 @@ mod tests {
             config.registration.ensemble_grid_calibration = calibration;
             let base = PlanBase { case: case.clone(), guess: swab.initial_guess, config };
             let job = Job { swab_robot: swab.points_robot.clone(), alpha: 0.1, nr: 200, methods: Methods::Variable, seed: 3, frame: "psm1".into(), image_frame: "image".into(), stamp_ns: 1 };
-            let out = compute(&base, job, Arc::new(AtomicU64::new(0))).unwrap();
+            let out = compute(&base, job, &JobProgress::new(0.1, Methods::Variable)).unwrap();
             let m = &out.response.message;
             assert!(out.response.success && m.starts_with("variable margin: risk"), "{m}");
             assert_eq!(m.contains(raw), grid.is_some() && calibration == 0, "{m}");
