@@ -8,9 +8,12 @@
 # a short cargo-fuzz smoke run of every parser.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+# Each step's end and the time so far (CI allows 90 min; we aim well under 30).
+step() { echo "scripts/test.sh: $1 done at $((SECONDS / 60)) min $((SECONDS % 60)) s" >&2; }
 ./scripts/setup-debian.sh
 ./scripts/setup-python.sh
 ./scripts/setup-ros.sh
+step set-up
 ./scripts/supply-chain.sh
 # Lint gate: clippy on every target, warnings are errors (skipped, and said so, where the
 # clippy component is not installed).
@@ -19,6 +22,9 @@ if cargo clippy --version >/dev/null 2>&1; then
 else
   echo "scripts/test.sh: cargo clippy is not installed; lint gate skipped" >&2
 fi
+step "supply chain and clippy"
 cargo test --release
+step tests
 # Fuzz smoke: every parser target for 5 s (the documented run: fuzz/run.sh 60).
 ./fuzz/run.sh 5
+step "fuzz smoke"

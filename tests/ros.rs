@@ -42,6 +42,17 @@ fn bag_replay_compute_and_late_console() {
     let c = &r["compute"];
     assert_eq!(c["success"], true, "{c}");
     assert!(c["overall_risk"].as_f64().unwrap() <= 0.05);
+    // Our action client (`safemargin_node action compute_margin`): feedback up to the whole
+    // ensemble (Nr 400 and 250 exact) and a result within α; a goal cancelled after 2 s ends
+    // canceled with its ensemble stopped.
+    let a = &r["action"];
+    assert_eq!(a["status"], "succeeded", "{a}");
+    assert!(a["result"]["overall_risk_upper"].as_f64().unwrap() <= 0.05 && a["feedback_received"].as_u64().unwrap() > 0, "{a}");
+    let f = &a["last_feedback"];
+    assert_eq!((f["members_done"].as_u64(), f["members_total"].as_u64()), (Some(650), Some(650)), "{a}");
+    let c = &r["action_cancel"];
+    assert_eq!((c["status"].as_str(), c["result"]["message"].as_str()), (Some("canceled"), Some("cancelled")), "{c}");
+    assert!(c["cancel_to_result_s"].is_f64() && c["last_feedback"]["members_done"].as_u64().unwrap() < 50_000, "{c}");
     let l = &r["latched"];
     let pts = l["margin_mesh_points"].as_u64().unwrap();
     assert!(pts > 0 && pts.is_multiple_of(3), "TRIANGLE_LIST with {pts} points");

@@ -20,7 +20,7 @@ use safemargin::ros::params::{load_params, parse_ros_args};
     name = "safemargin_node",
     version,
     about = "The safemargin ROS 2 node (ros2-client over DDS), and small DDS tools for scripts",
-    override_usage = "safemargin_node [--replay BAG] [--rate R] [--ros-args -r __ns:=NS -r __node:=NAME -r from:=to -p k:=v --params-file F]\n       safemargin_node <call|latched|status|inject> ...",
+    override_usage = "safemargin_node [--replay BAG] [--rate R] [--ros-args -r __ns:=NS -r __node:=NAME -r from:=to -p k:=v --params-file F]\n       safemargin_node <call|action|latched|status|inject> ...",
     after_help = "Parameters, topics, services and the action: docs/ros.md.\nDDS discovery uses multicast: run it where that is allowed (launch_scripts/netns.sh gives a\nprivate loopback-only namespace)."
 )]
 struct Cli {
@@ -41,6 +41,19 @@ enum Tool {
     Call {
         #[command(subcommand)]
         service: Service,
+        #[command(flatten)]
+        target: Target,
+        /// Service mapping of the middleware on the other side: auto (from RMW_IMPLEMENTATION),
+        /// cyclone or enhanced (FastDDS).
+        #[arg(long, value_enum, default_value = "auto", global = true)]
+        mapping: Mapping,
+    },
+    /// Run the node's ComputeMargin action: feedback lines on stderr, Ctrl-C (or
+    /// --cancel-after) cancels the goal; prints how it ended as JSON (exit 1 unless it
+    /// succeeded).
+    Action {
+        #[command(subcommand)]
+        action: ActionCmd,
         #[command(flatten)]
         target: Target,
         /// Service mapping of the middleware on the other side: auto (from RMW_IMPLEMENTATION),
@@ -90,20 +103,63 @@ enum Service {
     /// safemargin/ComputeMargin: register the swab and grow the margin; unset values take
     /// the node's parameters.
     #[command(name = "compute_margin")]
+    ComputeMargin(ComputeArgs),
+}
+
+#[derive(Subcommand)]
+enum ActionCmd {
+    /// safemargin/action/ComputeMargin: as the service, with progress and cancel.
+    #[command(name = "compute_margin")]
     ComputeMargin {
-        /// Risk tolerance α, in (0, 1).
-        #[arg(long, value_parser = unit_open)]
-        alpha: Option<f64>,
-        /// Number of registrations Nr (1 to 1000000; α·Nr must be at least 20).
-        #[arg(long, value_parser = clap::value_parser!(u32).range(1..=1_000_000))]
-        nr: Option<u32>,
-        /// Which margins to grow.
-        #[arg(long, value_enum)]
-        method: Option<MethodArg>,
-        /// Seed of the ensemble (0 is the node's seed parameter).
-        #[arg(long)]
-        seed: Option<u64>,
+        #[command(flatten)]
+        args: ComputeArgs,
+        /// Cancel the goal this many seconds after it was accepted.
+        #[arg(long, value_parser = positive)]
+        cancel_after: Option<f64>,
     },
+}
+
+/// The ComputeMargin request; unset values take the node's parameters.
+#[derive(Args)]
+struct ComputeArgs {
+    /// Risk tolerance α, in (0, 1).
+    #[arg(long, value_parser = unit_open)]
+    alpha: Option<f64>,
+    /// Number of registrations Nr (1 to 1000000; α·Nr must be at least 20).
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=1_000_000))]
+    nr: Option<u32>,
+    /// Which margins to grow.
+    #[arg(long, value_enum)]
+    method: Option<MethodArg>,
+    /// Seed of the ensemble (0 is the node's seed parameter).
+    #[arg(long)]
+    seed: Option<u64>,
+}
+
+impl ComputeArgs {
+    fn request(&self) -> ComputeMarginRequest {
+        ComputeMarginRequest {
+            risk_tolerance: self.alpha.unwrap_or(0.0),
+            n_registrations: self.nr.unwrap_or(0),
+            method: match self.method {
+                None => String::new(),
+                Some(MethodArg::Variable) => "variable".into(),
+                Some(MethodArg::Uniform) => "uniform".into(),
+                Some(MethodArg::Both) => "both".into(),
+            },
+            seed: self.seed.unwrap_or(0),
+        }
+    }
+}
+
+impl Mapping {
+    fn as_str(self) -> &'static str {
+        match self {
+            Mapping::Auto => "auto",
+            Mapping::Cyclone => "cyclone",
+            Mapping::Enhanced => "enhanced",
+        }
+    }
 }
 
 #[derive(Args)]
@@ -158,29 +214,33 @@ fn run(cli: Cli, ra: safemargin::ros::params::RosArgs) -> Result<(), String> {
     let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_target(false).try_init();
     let print = |v: &dyn erased::Json| v.print();
     match cli.tool {
-        Some(Tool::Call { service, target, mapping }) => {
-            let mapping = match mapping {
-                Mapping::Auto => "auto",
-                Mapping::Cyclone => "cyclone",
-                Mapping::Enhanced => "enhanced",
+        Some(Tool::Action { action: ActionCmd::ComputeMargin { args, cancel_after }, target, mapping }) => {
+            let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+            {
+                let s = stop.clone();
+                let _ = ctrlc::set_handler(move || s.store(true, std::sync::atomic::Ordering::SeqCst));
+            }
+            let start = std::time::Instant::now();
+            let cancel = || stop.load(std::sync::atomic::Ordering::SeqCst) || cancel_after.is_some_and(|t| start.elapsed().as_secs_f64() >= t);
+            let mut show = |f: &safemargin::ros::msgs::ComputeMarginFeedback| {
+                let risk = if f.current_risk.is_finite() { format!("  risk {:.4}", f.current_risk) } else { String::new() };
+                eprintln!("{:>16} {:5.1} %  members {}/{}  iterations {}{risk}", f.stage, 100.0 * f.progress, f.members_done, f.members_total, f.iterations);
             };
+            let action = format!("{}/compute_margin", target.node.trim_end_matches('/'));
+            let out = tools::run_action(&action, mapping.as_str(), args.request(), Duration::from_secs_f64(target.timeout), &cancel, &mut show)?;
+            print(&out)?;
+            if out.status == "succeeded" {
+                Ok(())
+            } else {
+                Err(format!("the goal ended {}: {}", out.status, out.result.message))
+            }
+        }
+        Some(Tool::Call { service, target, mapping }) => {
+            let mapping = mapping.as_str();
             let timeout = Duration::from_secs_f64(target.timeout);
             let name = |svc: &str| format!("{}/{svc}", target.node.trim_end_matches('/'));
             match service {
-                Service::ComputeMargin { alpha, nr, method, seed } => {
-                    let req = ComputeMarginRequest {
-                        risk_tolerance: alpha.unwrap_or(0.0),
-                        n_registrations: nr.unwrap_or(0),
-                        method: match method {
-                            None => String::new(),
-                            Some(MethodArg::Variable) => "variable".into(),
-                            Some(MethodArg::Uniform) => "uniform".into(),
-                            Some(MethodArg::Both) => "both".into(),
-                        },
-                        seed: seed.unwrap_or(0),
-                    };
-                    print(&tools::call_compute(&name("compute_margin"), mapping, req, timeout)?)
-                }
+                Service::ComputeMargin(args) => print(&tools::call_compute(&name("compute_margin"), mapping, args.request(), timeout)?),
                 Service::StartSwab => print(&tools::call_trigger(&name("start_swab"), mapping, timeout)?),
                 Service::StopSwab => print(&tools::call_trigger(&name("stop_swab"), mapping, timeout)?),
                 Service::ClearSwab => print(&tools::call_trigger(&name("clear_swab"), mapping, timeout)?),
@@ -265,6 +325,9 @@ mod tests {
             &["call", "compute_margin", "--node", "safemargin"],
             &["call", "start_swab", "--timeout", "-1"],
             &["call", "open_pod_bay_doors"],
+            &["action", "compute_margin", "--cancel-after", "0"],
+            &["action", "compute_margin", "--alpha", "0"],
+            &["action", "start_swab"],
             &["--replya", "bags/phantom_swab"],
             &["--rate", "0"],
         ] {
@@ -273,11 +336,18 @@ mod tests {
         }
         let ok = parse(&["call", "compute_margin", "--alpha", "0.05", "--nr", "4000", "--method", "both", "--node", "/ns/safemargin"]).unwrap();
         match ok.tool {
-            Some(Tool::Call { service: Service::ComputeMargin { alpha, nr, method, .. }, target, .. }) => {
-                assert_eq!((alpha, nr, target.node.as_str()), (Some(0.05), Some(4000), "/ns/safemargin"));
-                assert!(matches!(method, Some(MethodArg::Both)));
+            Some(Tool::Call { service: Service::ComputeMargin(a), target, .. }) => {
+                assert_eq!((a.alpha, a.nr, target.node.as_str()), (Some(0.05), Some(4000), "/ns/safemargin"));
+                assert!(matches!(a.method, Some(MethodArg::Both)));
             }
             _ => panic!("not parsed as compute_margin"),
+        }
+        match parse(&["action", "compute_margin", "--nr", "200000", "--cancel-after", "2.5"]).unwrap().tool {
+            Some(Tool::Action { action: ActionCmd::ComputeMargin { args, cancel_after }, .. }) => {
+                assert_eq!((args.nr, cancel_after), (Some(200_000), Some(2.5)));
+                assert_eq!(args.request().risk_tolerance, 0.0, "unset: the node's parameter");
+            }
+            _ => panic!("not parsed as an action"),
         }
     }
 }

@@ -199,9 +199,16 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
             node.create_publisher::<$ty>(&t, None).map_err(|e| format!("{e:?}"))?
         }};
     }
+    // RustDDS repairs what a reader lost in rounds of at most 8 kB, one round every 10 ms
+    // (~0.8 MB/s), or every fifth of the writer's Deadline (≥ 1 ms): a megabyte-sized mesh
+    // that overflowed a console's socket buffer took seconds to repair. The latched writers
+    // offer a 5 ms Deadline for that reason alone (RustDDS does not check an offered
+    // deadline; any reader's requested deadline, infinite by default, is compatible):
+    // repair rounds every 1 ms, ~8 MB/s.
+    let latched_qos = reliable(true, 1).deadline(Some(Duration::from_millis(5)));
     macro_rules! latched {
         ($ty:ty, $n:expr, $pkg:expr, $tn:expr) => {
-            publisher!($ty, $n, $pkg, $tn, reliable(true, 1))
+            publisher!($ty, $n, $pkg, $tn, latched_qos.clone())
         };
     }
     let pub_margin = latched!(Marker, "~/margin_mesh", "visualization_msgs", "Marker");

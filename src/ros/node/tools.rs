@@ -60,6 +60,77 @@ pub fn call_compute(service: &str, mapping: &str, req: ComputeMarginRequest, tim
     call(service, mapping, ("safemargin", "ComputeMargin"), req, timeout)
 }
 
+/// How a ComputeMargin action ended ([`run_action`]).
+#[derive(Debug, Serialize)]
+pub struct ActionOutcome {
+    /// succeeded, canceled, aborted (or unknown).
+    pub status: String,
+    pub result: ComputeMarginResult,
+    /// Feedback messages received, and the last one.
+    pub feedback_received: usize,
+    pub last_feedback: Option<ComputeMarginFeedback>,
+    /// Seconds from our cancel request to the result, when we cancelled.
+    pub cancel_to_result_s: Option<f64>,
+}
+
+/// Run `~/compute_margin` as an action (safemargin/action/ComputeMargin): send the goal,
+/// hand every feedback to `on_feedback`, and cancel the goal once `cancel` returns true
+/// (Ctrl-C, a time limit); returns how it ended.
+pub fn run_action(action: &str, mapping: &str, goal: ComputeMarginGoal, timeout: Duration, cancel: &dyn Fn() -> bool, on_feedback: &mut dyn FnMut(&ComputeMarginFeedback)) -> Result<ActionOutcome, String> {
+    use ros2_client::action::{ActionClientQosPolicies, GoalStatusEnum};
+    let mut node = client_node("safemargin_action_client")?;
+    let q = reliable(false, 10);
+    let qos = ActionClientQosPolicies { goal_service: q.clone(), result_service: q.clone(), cancel_service: q.clone(), feedback_subscription: q, status_subscription: reliable(true, 1) };
+    let client = node
+        .create_action_client::<ComputeMarginGoal, ComputeMarginResult, ComputeMarginFeedback>(service_mapping(mapping), &Name::parse(action).map_err(|e| format!("{e:?}"))?, &ros2_client::ActionTypeName::new("safemargin", "ComputeMargin"), qos)
+        .map_err(|e| format!("{e:?}"))?;
+    let start = Instant::now();
+    let left = || timeout.saturating_sub(start.elapsed());
+    let timed_out = || format!("timed out after {:.0} s waiting for {action}", timeout.as_secs_f64());
+    let goal_id = smol::block_on(with_timeout(left(), action, async {
+        client.goal_client().wait_for_service(&node).await;
+        // As for a service call: let the server match our writers too.
+        smol::Timer::after(Duration::from_millis(500)).await;
+        let (id, resp) = client.async_send_goal(goal).await.map_err(|e| format!("{action}: {e:?}"))?;
+        if resp.accepted {
+            Ok(id)
+        } else {
+            Err(format!("{action}: goal rejected"))
+        }
+    }))?;
+    let result_req = client.request_result(goal_id).map_err(|e| format!("{action}: {e:?}"))?;
+    let (mut received, mut last) = (0usize, None);
+    let mut cancelled_at: Option<Instant> = None;
+    loop {
+        while let Ok(Some(f)) = client.receive_feedback(goal_id) {
+            on_feedback(&f);
+            received += 1;
+            last = Some(f);
+        }
+        match client.receive_result(result_req) {
+            Ok(Some((status, result))) => {
+                let status = match status {
+                    GoalStatusEnum::Succeeded => "succeeded",
+                    GoalStatusEnum::Canceled => "canceled",
+                    GoalStatusEnum::Aborted => "aborted",
+                    _ => "unknown",
+                };
+                return Ok(ActionOutcome { status: status.into(), result, feedback_received: received, last_feedback: last, cancel_to_result_s: cancelled_at.map(|t| t.elapsed().as_secs_f64()) });
+            }
+            Ok(None) => {}
+            Err(e) => return Err(format!("{action}: unreadable result: {e:?}")),
+        }
+        if cancelled_at.is_none() && cancel() {
+            client.cancel_goal(goal_id).map_err(|e| format!("{action}: cancel: {e:?}"))?;
+            cancelled_at = Some(Instant::now());
+        }
+        if left().is_zero() {
+            return Err(timed_out());
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
 /// What a late-joining console receives from the node's latched topics.
 #[derive(Debug, Serialize)]
 pub struct LatchedOutputs {
