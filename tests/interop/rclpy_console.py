@@ -142,6 +142,7 @@ def action_checks(node, ns, wait):
     fb = []
     gh = send(Action.Goal(), fb)
     res = wait(gh.get_result_async(), 300.0)
+    time.sleep(0.3)  # the last feedback is sent just before the result, on another writer
     out["action"] = {"accepted": gh.accepted, "status": res.status, "result": result(res.result), "feedback": [f[1:] for f in fb]}
     # A goal that would take a minute (Nr 200 000), cancelled once the ensemble runs.
     fb = []
@@ -153,6 +154,8 @@ def action_checks(node, ns, wait):
     at_cancel = fb[-1][1:] if fb else None
     cancel = wait(gh.cancel_goal_async())
     res = wait(gh.get_result_async(), 120.0)
+    cancelled_after = time.monotonic() - asked
+    time.sleep(0.3)
     out["cancel"] = {
         "accepted": gh.accepted,
         "return_code": cancel.return_code,
@@ -160,7 +163,7 @@ def action_checks(node, ns, wait):
         "goal": bytes(gh.goal_id.uuid).hex(),
         "status": res.status,
         "result": result(res.result),
-        "cancel_to_result_s": time.monotonic() - asked,
+        "cancel_to_result_s": cancelled_after,
         "feedback_at_cancel": at_cancel,
         "feedback_last": fb[-1][1:] if fb else None,
     }

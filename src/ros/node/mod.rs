@@ -510,9 +510,12 @@ pub struct RunOptions {
     pub base_dir: Option<PathBuf>,
 }
 
-pub mod dds;
-pub mod tools;
+#[cfg(feature = "dds")]
 pub mod action;
+#[cfg(feature = "dds")]
+pub mod dds;
+#[cfg(feature = "dds")]
+pub mod tools;
 
 #[cfg(test)]
 mod tests {

@@ -101,21 +101,29 @@ pub fn run_action(action: &str, mapping: &str, goal: ComputeMarginGoal, timeout:
     let result_req = client.request_result(goal_id).map_err(|e| format!("{action}: {e:?}"))?;
     let (mut received, mut last) = (0usize, None);
     let mut cancelled_at: Option<Instant> = None;
+    let mut ended = None;
     loop {
         while let Ok(Some(f)) = client.receive_feedback(goal_id) {
             on_feedback(&f);
             received += 1;
             last = Some(f);
         }
+        if let Some(((status, result), cancel_to_result_s)) = ended {
+            let status = match status {
+                GoalStatusEnum::Succeeded => "succeeded",
+                GoalStatusEnum::Canceled => "canceled",
+                GoalStatusEnum::Aborted => "aborted",
+                _ => "unknown",
+            };
+            return Ok(ActionOutcome { status: status.into(), result, feedback_received: received, last_feedback: last, cancel_to_result_s });
+        }
         match client.receive_result(result_req) {
-            Ok(Some((status, result))) => {
-                let status = match status {
-                    GoalStatusEnum::Succeeded => "succeeded",
-                    GoalStatusEnum::Canceled => "canceled",
-                    GoalStatusEnum::Aborted => "aborted",
-                    _ => "unknown",
-                };
-                return Ok(ActionOutcome { status: status.into(), result, feedback_received: received, last_feedback: last, cancel_to_result_s: cancelled_at.map(|t| t.elapsed().as_secs_f64()) });
+            Ok(Some(r)) => {
+                // The node sends its last feedback just before the result, on another
+                // writer: read it before returning.
+                ended = Some((r, cancelled_at.map(|t| t.elapsed().as_secs_f64())));
+                std::thread::sleep(Duration::from_millis(200));
+                continue;
             }
             Ok(None) => {}
             Err(e) => return Err(format!("{action}: unreadable result: {e:?}")),
