@@ -137,6 +137,22 @@ fn node_options(p: &NodeParams, shared: &Arc<Mutex<NodeParams>>, started: &Arc<A
     }))
 }
 
+/// Hand everything waiting on `next` (a reader's samples, a server's requests) to `each`;
+/// returns how many were malformed (each logged as a malformed `what`).
+fn drain<T, E: std::fmt::Debug>(what: &str, mut next: impl FnMut() -> Result<Option<T>, E>, mut each: impl FnMut(T)) -> u64 {
+    let mut malformed = 0;
+    loop {
+        match next() {
+            Ok(Some(x)) => each(x),
+            Ok(None) => return malformed,
+            Err(e) => {
+                malformed += 1;
+                tracing::warn!("malformed {what}: {e:?}");
+            }
+        }
+    }
+}
+
 /// Run the node until SIGINT/SIGTERM.
 pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
@@ -364,16 +380,8 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
             }
         }
         if let Some(g) = &gate_sub {
-            loop {
-                match g.take() {
-                    Ok(Some((joy, _))) => core.on_gate(&joy),
-                    Ok(None) => break,
-                    Err(e) => {
-                        core.malformed += 1;
-                        tracing::warn!("malformed gate message: {e:?}");
-                    }
-                }
-            }
+            let bad = drain("gate message", || g.take(), |(joy, _)| core.on_gate(&joy));
+            core.malformed += bad;
         }
         // Replay at the original timing.
         while let Some(m) = replay.last() {
@@ -399,141 +407,98 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
             busy = true;
         }
         // Services.
+        let mut malformed = 0;
         for (srv, which) in [(&srv_start, 0), (&srv_stop, 1), (&srv_clear, 2)] {
-            loop {
-                match srv.receive_request() {
-                    Ok(Some((id, _))) => {
-                        let resp = match which {
-                            0 => core.start_swab(),
-                            1 => core.stop_swab(),
-                            _ => core.clear_swab(),
-                        };
-                        if let Err(e) = srv.send_response(id, resp) {
-                            tracing::warn!("trigger response failed: {e:?}");
-                        }
-                    }
-                    Ok(None) => break,
-                    Err(e) => {
-                        core.malformed += 1;
-                        tracing::warn!("malformed trigger request: {e:?}");
-                    }
+            malformed += drain("trigger request", || srv.receive_request(), |(id, _)| {
+                let resp = match which {
+                    0 => core.start_swab(),
+                    1 => core.stop_swab(),
+                    _ => core.clear_swab(),
+                };
+                if let Err(e) = srv.send_response(id, resp) {
+                    tracing::warn!("trigger response failed: {e:?}");
+                }
+            });
+        }
+        malformed += drain("compute request", || srv_compute.receive_request(), |(id, req)| {
+            busy = true;
+            if pending_compute.is_some() {
+                let _ = srv_compute.send_response(id, ComputeMarginResponse { success: false, message: "a computation is already running; wait for its result".into(), ..Default::default() });
+                return;
+            }
+            match core.start_compute(&req, clock!()) {
+                Ok(()) => pending_compute = Some(Pending::Service(id)),
+                Err(resp) => {
+                    tracing::warn!("compute refused: {}", resp.message);
+                    let _ = srv_compute.send_response(id, resp);
                 }
             }
-        }
-        loop {
-            match srv_compute.receive_request() {
-                Ok(Some((id, req))) => {
-                    busy = true;
-                    if pending_compute.is_some() {
-                        let _ = srv_compute.send_response(id, ComputeMarginResponse { success: false, message: "a computation is already running; wait for its result".into(), ..Default::default() });
-                        continue;
-                    }
-                    match core.start_compute(&req, clock!()) {
-                        Ok(()) => pending_compute = Some(Pending::Service(id)),
-                        Err(resp) => {
-                            tracing::warn!("compute refused: {}", resp.message);
-                            let _ = srv_compute.send_response(id, resp);
-                        }
-                    }
-                }
-                Ok(None) => break,
-                Err(e) => {
-                    core.malformed += 1;
-                    tracing::warn!("malformed compute request: {e:?}");
-                }
-            }
-        }
+        });
         // Action goals: each is accepted; one the service would refuse ends at once,
         // aborted with the reason as its result's message (a goal response carries none).
         let mut statuses_changed = false;
-        loop {
-            match action.receive_goal() {
-                Ok(Some((id, req))) => {
-                    busy = true;
-                    let now = clock!();
-                    if let Err(e) = action.send_goal_response(id, SendGoalResponse { accepted: true, stamp: RosTime::from_nanos(now) }) {
-                        tracing::warn!("goal response failed: {e:?}");
-                        continue;
-                    }
-                    let refused = if pending_compute.is_some() {
-                        Err(ComputeMarginResponse { success: false, message: "a computation is already running; wait for its result or cancel it".into(), ..Default::default() })
-                    } else {
-                        core.start_compute(&req.goal, now)
-                    };
-                    match refused {
-                        Ok(()) => {
-                            tracing::info!("goal {:?} executing", req.goal_id);
-                            pending_compute = Some(Pending::Goal(req.goal_id));
-                            goals.add(req.goal_id, now, GoalStatusEnum::Executing, None);
-                            last_feedback = Instant::now() - Duration::from_secs(1);
-                        }
-                        Err(resp) => {
-                            tracing::warn!("goal {:?} aborted: {}", req.goal_id, resp.message);
-                            goals.add(req.goal_id, now, GoalStatusEnum::Aborted, Some(resp));
-                        }
+        malformed += drain("goal request", || action.receive_goal(), |(id, req)| {
+            busy = true;
+            let now = clock!();
+            if let Err(e) = action.send_goal_response(id, SendGoalResponse { accepted: true, stamp: RosTime::from_nanos(now) }) {
+                tracing::warn!("goal response failed: {e:?}");
+                return;
+            }
+            let refused = if pending_compute.is_some() {
+                Err(ComputeMarginResponse { success: false, message: "a computation is already running; wait for its result or cancel it".into(), ..Default::default() })
+            } else {
+                core.start_compute(&req.goal, now)
+            };
+            match refused {
+                Ok(()) => {
+                    tracing::info!("goal {:?} executing", req.goal_id);
+                    pending_compute = Some(Pending::Goal(req.goal_id));
+                    goals.add(req.goal_id, now, GoalStatusEnum::Executing, None);
+                    last_feedback = Instant::now() - Duration::from_secs(1);
+                }
+                Err(resp) => {
+                    tracing::warn!("goal {:?} aborted: {}", req.goal_id, resp.message);
+                    goals.add(req.goal_id, now, GoalStatusEnum::Aborted, Some(resp));
+                }
+            }
+            statuses_changed = true;
+        });
+        malformed += drain("cancel request", || action.receive_cancel_request(), |(id, req)| {
+            busy = true;
+            let resp = match cancel_goal_info(&req).map(|info| goals.cancel(&info)) {
+                Ok(Ok(canceling)) => {
+                    // Only one goal executes at a time: the computation's.
+                    if matches!(&pending_compute, Some(Pending::Goal(g)) if canceling.iter().any(|i| i.goal_id == *g)) {
+                        core.cancel_compute();
                     }
                     statuses_changed = true;
+                    CancelGoalResponse { return_code: CancelGoalResponseEnum::None, goals_canceling: canceling }
                 }
-                Ok(None) => break,
+                Ok(Err(code)) => CancelGoalResponse { return_code: code, goals_canceling: Vec::new() },
                 Err(e) => {
-                    core.malformed += 1;
-                    tracing::warn!("malformed goal request: {e:?}");
+                    tracing::warn!("unreadable cancel request: {e}");
+                    CancelGoalResponse { return_code: CancelGoalResponseEnum::Rejected, goals_canceling: Vec::new() }
                 }
+            };
+            if let Err(e) = action.send_cancel_response(id, resp) {
+                tracing::warn!("cancel response failed: {e:?}");
             }
-        }
-        loop {
-            match action.receive_cancel_request() {
-                Ok(Some((id, req))) => {
-                    busy = true;
-                    let resp = match cancel_goal_info(&req).map(|info| goals.cancel(&info)) {
-                        Ok(Ok(canceling)) => {
-                            // Only one goal executes at a time: the computation's.
-                            if matches!(&pending_compute, Some(Pending::Goal(g)) if canceling.iter().any(|i| i.goal_id == *g)) {
-                                core.cancel_compute();
-                            }
-                            statuses_changed = true;
-                            CancelGoalResponse { return_code: CancelGoalResponseEnum::None, goals_canceling: canceling }
-                        }
-                        Ok(Err(code)) => CancelGoalResponse { return_code: code, goals_canceling: Vec::new() },
-                        Err(e) => {
-                            tracing::warn!("unreadable cancel request: {e}");
-                            CancelGoalResponse { return_code: CancelGoalResponseEnum::Rejected, goals_canceling: Vec::new() }
-                        }
-                    };
-                    if let Err(e) = action.send_cancel_response(id, resp) {
-                        tracing::warn!("cancel response failed: {e:?}");
+        });
+        malformed += drain("result request", || action.receive_result_request(), |(id, req)| {
+            busy = true;
+            match goals.get_mut(&req.goal_id) {
+                Some(g) => match &g.result {
+                    Some(result) => {
+                        let _ = action.send_result(id, GetResultResponse { status: g.status, result: result.clone() });
                     }
-                }
-                Ok(None) => break,
-                Err(e) => {
-                    core.malformed += 1;
-                    tracing::warn!("malformed cancel request: {e:?}");
-                }
-            }
-        }
-        loop {
-            match action.receive_result_request() {
-                Ok(Some((id, req))) => {
-                    busy = true;
-                    match goals.get_mut(&req.goal_id) {
-                        Some(g) => match &g.result {
-                            Some(result) => {
-                                let _ = action.send_result(id, GetResultResponse { status: g.status, result: result.clone() });
-                            }
-                            None => g.waiting.push(id),
-                        },
-                        None => {
-                            let _ = action.send_result(id, GetResultResponse { status: GoalStatusEnum::Unknown, result: ComputeMarginResult { success: false, message: "unknown goal".into(), ..Default::default() } });
-                        }
-                    }
-                }
-                Ok(None) => break,
-                Err(e) => {
-                    core.malformed += 1;
-                    tracing::warn!("malformed result request: {e:?}");
+                    None => g.waiting.push(id),
+                },
+                None => {
+                    let _ = action.send_result(id, GetResultResponse { status: GoalStatusEnum::Unknown, result: ComputeMarginResult { success: false, message: "unknown goal".into(), ..Default::default() } });
                 }
             }
-        }
+        });
+        core.malformed += malformed;
         if let Some(end) = core.poll_compute() {
             let (resp, status) = match end {
                 JobEnd::Done(out) => {
