@@ -246,12 +246,18 @@ pub fn compute(base: &PlanBase, job: Job, progress: &JobProgress) -> Result<Comp
     progress.set_stage("surfaces");
     // The console is shown the first margin: its full surface (for the metrics) and the
     // lighter console meshes (what goes over the network).
+    let t = Instant::now();
     let full = crate::report::surfaces_of(&result, &config, 1).map_err(|e| e.to_string())?;
+    let surfaces_s = t.elapsed().as_secs_f64();
     cancelled()?;
+    let t = Instant::now();
     let console = crate::report::console_meshes(&result, &full, &config).ok_or("no margin computed")?;
+    let console_s = t.elapsed().as_secs_f64();
     cancelled()?;
     let robot_from_image = result.nominal.image_from_robot.inverse();
+    let t = Instant::now();
     let clearance = Arc::new(crate::mesh::clearance::Clearance::new(&full.margins.first().ok_or("no margin computed")?.0.mesh, &full.tumor, result.nominal.image_from_robot)?);
+    tracing::info!("surfaces {surfaces_s:.2} s, console meshes {console_s:.2} s, clearance {:.2} s", t.elapsed().as_secs_f64());
     let elapsed = start.elapsed().as_secs_f64();
     let (_, first_metrics) = full.margins.first().ok_or("no margin computed")?;
     let first_surface = &console.margin;
