@@ -220,8 +220,7 @@ fn run(cli: Cli, ra: safemargin::ros::params::RosArgs) -> Result<(), String> {
                 let s = stop.clone();
                 let _ = ctrlc::set_handler(move || s.store(true, std::sync::atomic::Ordering::SeqCst));
             }
-            let start = std::time::Instant::now();
-            let cancel = || stop.load(std::sync::atomic::Ordering::SeqCst) || cancel_after.is_some_and(|t| start.elapsed().as_secs_f64() >= t);
+            let cancel = |since_accepted: Duration| stop.load(std::sync::atomic::Ordering::SeqCst) || cancel_after.is_some_and(|t| since_accepted.as_secs_f64() >= t);
             let mut show = |f: &safemargin::ros::msgs::ComputeMarginFeedback| {
                 let risk = if f.current_risk.is_finite() { format!("  risk {:.4}", f.current_risk) } else { String::new() };
                 eprintln!("{:>16} {:5.1} %  members {}/{}  iterations {}{risk}", f.stage, 100.0 * f.progress, f.members_done, f.members_total, f.iterations);

@@ -74,9 +74,9 @@ pub struct ActionOutcome {
 }
 
 /// Run `~/compute_margin` as an action (safemargin/action/ComputeMargin): send the goal,
-/// hand every feedback to `on_feedback`, and cancel the goal once `cancel` returns true
-/// (Ctrl-C, a time limit); returns how it ended.
-pub fn run_action(action: &str, mapping: &str, goal: ComputeMarginGoal, timeout: Duration, cancel: &dyn Fn() -> bool, on_feedback: &mut dyn FnMut(&ComputeMarginFeedback)) -> Result<ActionOutcome, String> {
+/// hand every feedback to `on_feedback`, and cancel the goal once `cancel` (given the time
+/// since the goal was accepted) returns true (Ctrl-C, a time limit); returns how it ended.
+pub fn run_action(action: &str, mapping: &str, goal: ComputeMarginGoal, timeout: Duration, cancel: &dyn Fn(Duration) -> bool, on_feedback: &mut dyn FnMut(&ComputeMarginFeedback)) -> Result<ActionOutcome, String> {
     use ros2_client::action::{ActionClientQosPolicies, GoalStatusEnum};
     let mut node = client_node("safemargin_action_client")?;
     let q = reliable(false, 10);
@@ -98,6 +98,7 @@ pub fn run_action(action: &str, mapping: &str, goal: ComputeMarginGoal, timeout:
             Err(format!("{action}: goal rejected"))
         }
     }))?;
+    let accepted = Instant::now();
     let result_req = client.request_result(goal_id).map_err(|e| format!("{action}: {e:?}"))?;
     let (mut received, mut last) = (0usize, None);
     let mut cancelled_at: Option<Instant> = None;
@@ -128,7 +129,7 @@ pub fn run_action(action: &str, mapping: &str, goal: ComputeMarginGoal, timeout:
             Ok(None) => {}
             Err(e) => return Err(format!("{action}: unreadable result: {e:?}")),
         }
-        if cancelled_at.is_none() && cancel() {
+        if cancelled_at.is_none() && cancel(accepted.elapsed()) {
             client.cancel_goal(goal_id).map_err(|e| format!("{action}: cancel: {e:?}"))?;
             cancelled_at = Some(Instant::now());
         }
