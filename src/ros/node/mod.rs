@@ -138,15 +138,19 @@ impl JobProgress {
         }
     }
 
-    /// The action's feedback. `progress` is a rough fraction of the whole: registration up
-    /// to 5 %, the ensemble to 80 % (by members), each margin an equal share to 95 % (by the
-    /// logarithm of its risk from the first iteration's down to α), the surfaces the rest.
-    pub fn feedback(&self) -> ComputeMarginFeedback {
-        let stage = self.stage.lock().map(|s| *s).unwrap_or("");
+    fn stage(&self) -> &'static str {
+        self.stage.lock().map(|s| *s).unwrap_or("")
+    }
+
+    /// A rough fraction of the whole computation: registration up to 5 %, the ensemble to
+    /// 80 % (by members), each margin an equal share to 95 % (by the logarithm of its risk
+    /// from the first iteration's down to α), the surfaces the rest. No allocation: the node
+    /// asks for it on every pass of its loop (`~/status`).
+    pub fn fraction(&self) -> f32 {
         let (done, total) = (self.members_done.load(Ordering::Relaxed), self.members_total.load(Ordering::Relaxed));
         let (r0, r) = (f64::from_bits(self.first_risk.load(Ordering::Relaxed)), f64::from_bits(self.risk.load(Ordering::Relaxed)));
         let started = self.methods_started.load(Ordering::Relaxed);
-        let progress = match stage {
+        let f = match self.stage() {
             "registration" => 0.0,
             "ensemble" => 0.05 + 0.75 * done as f64 / total.max(1) as f64,
             "surfaces" => 0.95,
@@ -155,13 +159,19 @@ impl JobProgress {
                 0.8 + 0.15 * ((started.saturating_sub(1)) as f64 + g) / self.methods as f64
             }
         };
+        f as f32
+    }
+
+    /// The action's feedback ([`JobProgress::fraction`] as its `progress`).
+    pub fn feedback(&self) -> ComputeMarginFeedback {
+        let clamp = |x: u64| x.min(u32::MAX as u64) as u32;
         ComputeMarginFeedback {
-            stage: stage.to_string(),
-            progress: progress as f32,
-            members_done: done.min(u32::MAX as u64) as u32,
-            members_total: total.min(u32::MAX as u64) as u32,
-            iterations: self.iterations.load(Ordering::Relaxed).min(u32::MAX as u64) as u32,
-            current_risk: r,
+            stage: self.stage().to_string(),
+            progress: self.fraction(),
+            members_done: clamp(self.members_done.load(Ordering::Relaxed)),
+            members_total: clamp(self.members_total.load(Ordering::Relaxed)),
+            iterations: clamp(self.iterations.load(Ordering::Relaxed)),
+            current_risk: f64::from_bits(self.risk.load(Ordering::Relaxed)),
         }
     }
 }
@@ -489,7 +499,7 @@ impl NodeCore {
     }
 
     pub fn status(&self, stamp_ns: i64) -> Status {
-        let progress = if self.job.is_some() { self.progress.feedback().progress } else { 0.0 };
+        let progress = if self.job.is_some() { self.progress.fraction() } else { 0.0 };
         Status {
             header: convert::header(&self.last_frame, stamp_ns),
             state: self.state.to_string(),
