@@ -18,6 +18,9 @@ registration:
     surface_offset_prior_mm: null  # estimate a constant offset of the swabbed surface along its
                                # normals with the pose, under a N(0, tau^2) prior of this tau (mm)
                                # (segmentation too large/small, tool indenting); null: none
+    tool_offset_prior_mm: null # estimate a tool-tip offset along the tool axis with the pose,
+                               # under a N(0, tau^2) prior (mm); needs the swab's orientations
+                               # (CSV qx,qy,qz,qw; the node's measured_cp); null: none
   nominal:
     start_rotations_deg: [10.0, 20.0]  # multi-start offsets about each axis, both signs
     max_fit_rmse_mm: 3.0       # registration fails above this RMSE

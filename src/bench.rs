@@ -103,7 +103,7 @@ fn bench_plan(config: Config, real_kidney: Option<(&Path, &str)>) -> Result<(Pla
         }
     };
     let swab = simulate_swab(&case.surface, &SwabOptions::default(), 1)?;
-    Ok((Plan { case, swab_robot: swab.points_robot, guess: swab.initial_guess, config, truth: Some(swab.robot_from_image.inverse()) }, name))
+    Ok((Plan { case, swab_robot: swab.points_robot, swab_axes: swab.tool_axes_robot, guess: swab.initial_guess, config, truth: Some(swab.robot_from_image.inverse()) }, name))
 }
 
 /// What [`export_peers`] wrote, and our own rates on exactly those members.

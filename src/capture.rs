@@ -146,7 +146,7 @@ pub fn run(config: &Config, opts: &CaptureOptions, progress: &(dyn Fn(usize, usi
     config.validate()?;
     let start = std::time::Instant::now();
     let w = world(opts, config)?;
-    let plan0 = Plan { case: w.case.clone(), swab_robot: Vec::new(), guess: Iso3::identity(), config: config.clone(), truth: None };
+    let plan0 = Plan { case: w.case.clone(), swab_robot: Vec::new(), swab_axes: Vec::new(), guess: Iso3::identity(), config: config.clone(), truth: None };
     let (target, _) = plan0.target()?;
     let tumor = w.case.tumor_centre();
     let truth_surface = TrueSurface { inside: w.inside.as_ref(), reality: SwabReality::default() };
@@ -172,7 +172,7 @@ pub fn run(config: &Config, opts: &CaptureOptions, progress: &(dyn Fn(usize, usi
                 }
                 let mut cfg = config.clone();
                 cfg.seed = seed;
-                let plan = Plan { case: w.case.clone(), swab_robot: swab.points_robot, guess: swab.initial_guess, config: cfg, truth: Some(truth) };
+                let plan = Plan { case: w.case.clone(), swab_robot: swab.points_robot, swab_axes: swab.tool_axes_robot, guess: swab.initial_guess, config: cfg, truth: Some(truth) };
                 let reference = crate::registration::icp(&plan.swab_robot, target.as_ref(), &truth, &config.registration.icp)?;
                 let t = std::time::Instant::now();
                 let r = plan.register(target.as_ref());

@@ -286,6 +286,7 @@ impl EnsembleConfig {
             tool_offset_sd_mm: self.error_sources.tool_offset_sd_mm,
             segmentation_offset_sd_mm: self.error_sources.segmentation_offset_sd_mm,
             surface_normals,
+            tool_axes: Vec::new(),
             rival_starts: Vec::new(),
         }
     }
@@ -526,6 +527,14 @@ impl Config {
             }
             if icp.metric != IcpMetric::PointToPlane {
                 return Err(ConfigError::field("registration.icp.surface_offset_prior_mm", tau, "needs metric: point_to_plane (a point-to-point fit has no normals to offset along)"));
+            }
+        }
+        if let Some(tau) = icp.tool_offset_prior_mm {
+            if !(tau > 0.0 && tau <= 20.0) {
+                return Err(ConfigError::field("registration.icp.tool_offset_prior_mm", tau, "must be in (0, 20] mm, or null"));
+            }
+            if icp.metric != IcpMetric::PointToPlane {
+                return Err(ConfigError::field("registration.icp.tool_offset_prior_mm", tau, "needs metric: point_to_plane"));
             }
         }
         let tp = self.registration.target_points;

@@ -19,13 +19,13 @@ use crate::config::{Config, Methods, NoiseEstimate};
 use crate::error::{MarginError, Result, VolumeError};
 use crate::margin::grow::{grow_with, GrowCache, GrowResult, Method};
 use crate::margin::{RiskModel, Roi};
-use crate::math::{Iso3, Point3};
+use crate::math::{Iso3, Point3, Vector3};
 use crate::mesh::{extract_surface, TriMesh};
 use crate::phantom::{PhantomCase, TumorPlacement};
 use crate::registration::target::{downsample_vertices, MeshTarget, PointTarget, Target};
 use crate::registration::ensemble::{EnsembleOptions, GridCalibration};
 use crate::registration::check::ModelCheck;
-use crate::registration::{ensemble, register_nominal, Ensemble, IcpMetric, Nominal};
+use crate::registration::{ensemble, Ensemble, IcpMetric, Nominal};
 use crate::volume::seg::{SegmentSelector, Segmentation};
 use crate::volume::{Geometry, Mask};
 
@@ -293,6 +293,9 @@ pub struct RegistrationSummary {
     /// The surface offset estimated with the pose (`registration.icp.surface_offset_prior_mm`;
     /// `None`: not estimated).
     pub surface_offset: Option<SurfaceOffset>,
+    /// The tool-tip offset estimated with the pose (`registration.icp.tool_offset_prior_mm`;
+    /// `None`: not asked for).
+    pub tool_offset: Option<ToolOffset>,
     /// When the swab carried the tool's orientations (`qx,qy,qz,qw` in the CSV): the angle
     /// (deg) within which the tool axis stayed. Set by the caller that read them.
     pub tool_axis_spread_deg: Option<f64>,
@@ -331,6 +334,48 @@ impl SurfaceOffset {
     }
 }
 
+/// A tool-tip offset along the tool axis estimated jointly with the nominal pose
+/// (`registration.icp.tool_offset_prior_mm`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct ToolOffset {
+    /// ℓ (mm; positive: the tip reported deeper than it touched). 0 without orientations.
+    pub estimate_mm: f64,
+    /// Its posterior standard deviation (mm; the prior's without orientations).
+    pub sd_mm: f64,
+    /// The prior's τ (mm).
+    pub prior_sd_mm: f64,
+    /// The swab constrains ℓ: its posterior standard deviation is below half the prior's.
+    /// Otherwise the prior stands: the members draw ℓ from it.
+    pub constrained: bool,
+    /// The swab had tool orientations. Without them ℓ is not estimated, and every member
+    /// draws a constant tool-tip offset of σ = τ per axis instead
+    /// (`ensemble.error_sources.tool_offset_sd_mm` at least τ).
+    pub orientations: bool,
+}
+
+impl ToolOffset {
+    pub fn summary(&self) -> String {
+        if !self.orientations {
+            format!("tool-tip offset: the swab has no tool orientations, so it cannot be estimated; every member draws a constant offset of σ {} mm per axis instead (the prior)", self.prior_sd_mm)
+        } else if self.constrained {
+            format!("tool-tip offset along the tool axis estimated with the pose: {:+.2} ± {:.2} mm (prior σ {} mm)", self.estimate_mm, self.sd_mm, self.prior_sd_mm)
+        } else {
+            format!(
+                "tool-tip offset: the swab does not constrain it ({:+.2} ± {:.2} mm against the prior's σ {} mm: the tool axis turned too little to tell it from a translation); the prior stands, the members draw it from the prior",
+                self.estimate_mm, self.sd_mm, self.prior_sd_mm
+            )
+        }
+    }
+}
+
+/// The largest angle (deg) of any tool axis from their mean (`None` for no axes): a tool-tip
+/// offset along the axis can be told from a translation only when the axis turns.
+pub fn axis_spread_deg(axes: &[Vector3]) -> Option<f64> {
+    let mean = axes.iter().fold(Vector3::zeros(), |a, v| a + v);
+    let m = mean.try_normalize(1e-12)?;
+    Some(axes.iter().map(|a| a.dot(&m).clamp(-1.0, 1.0).acos().to_degrees()).fold(0.0, f64::max))
+}
+
 /// An ensemble with how it was made.
 pub struct EnsembleRun {
     pub ensemble: Ensemble,
@@ -362,6 +407,10 @@ impl PlanResult {
 pub struct Plan {
     pub case: Case,
     pub swab_robot: Vec<Point3>,
+    /// The tool axis at each swab point (robot frame, unit, from the tool into the tissue: the
+    /// z axis of the tool's orientation), or empty when the swab has no orientations. With
+    /// `registration.icp.tool_offset_prior_mm` a tool-tip offset along it is estimated.
+    pub swab_axes: Vec<Vector3>,
     /// Initial guess of `image_from_robot`.
     pub guess: Iso3,
     pub config: Config,
@@ -422,6 +471,11 @@ impl Plan {
         })
     }
 
+    /// The swab has a tool axis for every point.
+    pub fn has_axes(&self) -> bool {
+        !self.swab_axes.is_empty() && self.swab_axes.len() == self.swab_robot.len()
+    }
+
     /// II-A: nominal registration: multi-start ICP around the guess and from the global
     /// search's best poses; refused when no fit is plausible or rival minima tie.
     pub fn register(&self, target: &dyn Target) -> Result<Nominal> {
@@ -437,7 +491,7 @@ impl Plan {
     /// The multi-start registration from the guess, its rotations and `extra` starts.
     pub fn register_from(&self, target: &dyn Target, extra: &[Iso3]) -> Result<Nominal> {
         let reg = &self.config.registration;
-        Ok(register_nominal(&self.swab_robot, target, &self.guess, extra, &self.case.tumor_probe_points(), &reg.icp, &reg.nominal)?)
+        Ok(crate::registration::register_nominal_with(&self.swab_robot, &self.swab_axes, target, &self.guess, extra, &self.case.tumor_probe_points(), &reg.icp, &reg.nominal)?)
     }
 
     /// The model check of `nominal` ([`crate::registration::check`]); `None` when it is off.
@@ -447,7 +501,7 @@ impl Plan {
         if !reg.model_check.enabled {
             return Ok(None);
         }
-        let c = crate::registration::check::check(&self.swab_robot, &nominal.image_from_robot, nominal.fit.surface_offset_mm, target, &self.case.surface, &reg.icp, &reg.model_check, self.config.seed)?;
+        let c = crate::registration::check::check(&self.swab_robot, &nominal.image_from_robot, nominal.fit.surface_offset_mm, (&self.swab_axes, nominal.fit.tool_offset_mm), target, &self.case.surface, &reg.icp, &reg.model_check, self.config.seed)?;
         if !c.consistent && reg.model_check.on_inconsistent == crate::registration::check::OnInconsistent::Refuse {
             return Err(crate::error::RegistrationError::InconsistentModel { summary: c.summary() }.into());
         }
@@ -479,6 +533,15 @@ impl Plan {
         };
         let mut opts = e.options(noise.used_mm, normals);
         opts.rival_starts = nominal.rival_starts();
+        if let Some(tau) = self.config.registration.icp.tool_offset_prior_mm {
+            if self.has_axes() {
+                opts.tool_axes = self.swab_axes.iter().map(|a| nominal.image_from_robot.rotation * a).collect();
+            } else {
+                // No orientations: the offset cannot be estimated; its prior reaches the
+                // margin as a constant offset per member along any axis.
+                opts.tool_offset_sd_mm = opts.tool_offset_sd_mm.max(tau);
+            }
+        }
         (opts, noise)
     }
 
@@ -613,7 +676,17 @@ impl Plan {
                 prior_sd_mm: tau,
                 constrained: nominal.fit.surface_offset_sd_mm < 0.5 * tau,
             }),
-            tool_axis_spread_deg: None,
+            tool_offset: self.config.registration.icp.tool_offset_prior_mm.map(|tau| {
+                let with = self.has_axes() && nominal.fit.tool_offset_sd_mm.is_finite();
+                ToolOffset {
+                    estimate_mm: if with { nominal.fit.tool_offset_mm } else { 0.0 },
+                    sd_mm: if with { nominal.fit.tool_offset_sd_mm } else { tau },
+                    prior_sd_mm: tau,
+                    constrained: with && nominal.fit.tool_offset_sd_mm < 0.5 * tau,
+                    orientations: self.has_axes(),
+                }
+            }),
+            tool_axis_spread_deg: if self.has_axes() { axis_spread_deg(&self.swab_axes) } else { None },
         };
         Ok(PlanResult { nominal, ensemble: ens, registration, roi, model, margins, timings })
     }
@@ -655,7 +728,7 @@ mod tests {
         config.ensemble.n_registrations = 2000;
         config.margin.alpha = 0.05;
         config.margin.methods = Methods::Variable;
-        let plan = Plan { case, swab_robot: swab.points_robot, guess: swab.initial_guess, config, truth: None };
+        let plan = Plan { case, swab_robot: swab.points_robot, swab_axes: swab.tool_axes_robot, guess: swab.initial_guess, config, truth: None };
         let run = |ticks, iterations| {
             let p = StopAt { ticks, iterations, ticked: AtomicU64::new(0), grown: AtomicU64::new(0) };
             let r = plan.run(&p);

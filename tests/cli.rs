@@ -349,13 +349,13 @@ fn bad_swabs_are_reported_clearly() {
     let c = case_copy("nan-swab", |d| {
         let s = std::fs::read_to_string(d.join("swab.csv")).unwrap();
         let mut lines: Vec<String> = s.lines().map(String::from).collect();
-        lines[7] = "1.0,NaN,2.0".into();
+        lines[7] = "1.0,NaN,2.0,0,0,0,1".into();
         std::fs::write(d.join("swab.csv"), lines.join("\n")).unwrap();
     });
     plan_fails(&c, &[], &["swab.csv:8", "finite"]);
     let c = case_copy("text-swab", |d| {
         let s = std::fs::read_to_string(d.join("swab.csv")).unwrap();
-        std::fs::write(d.join("swab.csv"), s.replacen('\n', "\n1.0,abc,2.0\n", 1)).unwrap();
+        std::fs::write(d.join("swab.csv"), s.replacen('\n', "\n1.0,abc,2.0,0,0,0,1\n", 1)).unwrap();
     });
     plan_fails(&c, &[], &["swab.csv:2", "abc"]);
     let c = case_copy("few-swab", |d| {

@@ -21,7 +21,7 @@ use crate::margin::{NearestRule, Roi};
 use crate::mesh::io as mesh_io;
 use crate::phantom::{simulate_swab, SwabOptions, TumorPlacement};
 use crate::pipeline::{Case, Plan, PlanResult, Progress, RegistrationSummary, Timings};
-use crate::registration::io::{read_transform, write_swab_csv, write_transform};
+use crate::registration::io::{read_transform, write_swab, write_transform};
 use crate::registration::{Ensemble, IcpMetric};
 use crate::report::{comparison_table, write_run, MarginMetrics, OutputDir};
 use crate::validate::{DirPolicy, Shard, SliceRun, ValidateOptions, ValidateReport};
@@ -176,7 +176,7 @@ pub fn demo(config: Config, case_seed: u64, out: &Path, overwrite: bool, progres
     let placement = TumorPlacement::default();
     let case = Case::phantom(&placement, case_seed, config.surface.smoothing_iterations)?;
     let swab = simulate_swab(&case.surface, &SwabOptions::default(), case_seed)?;
-    let plan = Plan { case, swab_robot: swab.points_robot, guess: swab.initial_guess, config, truth: Some(swab.robot_from_image.inverse()) };
+    let plan = Plan { case, swab_robot: swab.points_robot, swab_axes: swab.tool_axes_robot, guess: swab.initial_guess, config, truth: Some(swab.robot_from_image.inverse()) };
     // Validate output location before the expensive part.
     drop(OutputDir::create(out, overwrite)?);
     let result = plan.run(progress)?;
@@ -198,7 +198,7 @@ pub struct PlanInputs<'a> {
 pub fn plan(inputs: &PlanInputs, config: Config, out: &Path, overwrite: bool, progress: &dyn Progress, command: &str) -> Result<RunSummary> {
     config.validate()?;
     let read = crate::registration::io::read_swab(inputs.swab_csv)?;
-    let spread = read.tool_axis_spread_deg();
+    let axes = read.tool_axes();
     let swab = read.points;
     if swab.len() < config.registration.nominal.min_points {
         return Err(crate::error::RegistrationError::TooFewPoints { got: swab.len(), need: config.registration.nominal.min_points }.into());
@@ -207,9 +207,8 @@ pub fn plan(inputs: &PlanInputs, config: Config, out: &Path, overwrite: bool, pr
     let truth = inputs.truth.map(read_transform).transpose()?;
     drop(OutputDir::create(out, overwrite)?);
     let case = Case::from_files(inputs.segmentation, &inputs.kidney_segment, inputs.tumor_file, &inputs.tumor_segment, inputs.surface_stl, config.surface.smoothing_iterations)?;
-    let plan = Plan { case, swab_robot: swab, guess, config, truth };
-    let mut result = plan.run(progress)?;
-    result.registration.tool_axis_spread_deg = spread;
+    let plan = Plan { case, swab_robot: swab, swab_axes: axes, guess, config, truth };
+    let result = plan.run(progress)?;
     finish(&plan, result, out, overwrite, command)
 }
 
@@ -259,7 +258,7 @@ pub fn phantom(inputs: &PhantomInputs, out: &Path, overwrite: bool) -> Result<Ph
         &kidney.geometry,
         &[SegmentOut { name: "kidney", color: [0.85, 0.55, 0.45], mask: &kidney_only }, SegmentOut { name: "tumor", color: [0.9, 0.15, 0.15], mask: &tumor.data }],
     )?;
-    write_swab_csv(&dir.path("swab.csv"), &swab.points_robot)?;
+    write_swab(&dir.path("swab.csv"), &crate::registration::io::Swab::with_axes(swab.points_robot.clone(), &swab.tool_axes_robot))?;
     write_transform(&dir.path("initial_guess.json"), &swab.initial_guess, "image_from_robot")?;
     write_transform(&dir.path("ground_truth.json"), &swab.robot_from_image.inverse(), "image_from_robot")?;
     mesh_io::write_stl(&dir.path("kidney_surface.stl"), &surface)?;

@@ -40,6 +40,9 @@ impl RunSummary {
         if let Some(o) = &r.surface_offset {
             let _ = writeln!(s, "{}", o.summary());
         }
+        if let Some(o) = &r.tool_offset {
+            let _ = writeln!(s, "{}", o.summary());
+        }
         if let Some(c) = &r.model_check {
             let _ = writeln!(s, "{}", c.summary());
         }

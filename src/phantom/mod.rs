@@ -291,18 +291,34 @@ pub struct SwabOptions {
     /// Error of the initial registration guess: rotation (deg) and translation (mm).
     pub guess_error_deg: f64,
     pub guess_error_mm: f64,
+    /// The tool passes through a port (the robot's remote centre of motion) this far from the
+    /// patch's centre along `exposed_direction`, so its axis at each swab point points from
+    /// the port to the point and turns as the swab moves (150 mm: the kidney seen from a
+    /// laparoscopic port, the axis turning by about ±12° over half the exposed surface).
+    /// `None`: the tool axis stays along −`exposed_direction`.
+    pub port_distance_mm: Option<f64>,
+    /// The tool's wrist turns its tip's axis away from the shaft's (the port's) by up to this
+    /// angle (deg), drawn per point (uniform over the cone's solid angle): a surgeon who
+    /// articulates the wrist while swabbing. 0: the tip's axis is the shaft's.
+    #[serde(default)]
+    pub wrist_tilt_deg: f64,
 }
 
 impl Default for SwabOptions {
     fn default() -> Self {
-        Self { n_points: 553, noise_sd_mm: 1.0, coverage: 0.5, exposed_direction: DEFAULT_EXPOSED_DIRECTION, guess_error_deg: 5.0, guess_error_mm: 5.0 }
+        Self { n_points: 553, noise_sd_mm: 1.0, coverage: 0.5, exposed_direction: DEFAULT_EXPOSED_DIRECTION, guess_error_deg: 5.0, guess_error_mm: 5.0, port_distance_mm: Some(DEFAULT_PORT_DISTANCE_MM), wrist_tilt_deg: 0.0 }
     }
 }
+
+/// [`SwabOptions::port_distance_mm`]'s default (mm).
+pub const DEFAULT_PORT_DISTANCE_MM: f64 = 150.0;
 
 /// A simulated swab: points in the robot frame plus the truth.
 #[derive(Debug, Clone)]
 pub struct SimulatedSwab {
     pub points_robot: Vec<Point3>,
+    /// The tool axis at each point (robot frame, unit, from the tool into the tissue).
+    pub tool_axes_robot: Vec<Vector3>,
     /// Ground truth: maps image mm to robot mm.
     pub robot_from_image: Iso3,
     /// A perturbed guess of `image_from_robot` for the registration to start from.
@@ -409,8 +425,8 @@ pub fn project_to_boundary(inside: &(dyn Fn(&Point3) -> bool + Sync), p: &Point3
 /// [`simulate_swab`], or with `truth` a swab of the true surface: each sample moved onto it
 /// (samples whose segment along the mesh normal does not cross it, within 3 mm, are drawn
 /// again), moved by the deformation, then noise (σ across the tool axis, `axial_noise_factor`·σ
-/// along it) and the tool offset. The tool axis points into the organ, against
-/// `exposed_direction`.
+/// along it) and the tool offset. The tool axis points into the organ, from the port
+/// ([`SwabOptions::port_distance_mm`]) or against `exposed_direction`.
 pub fn simulate_swab_with(organ: &TriMesh, opts: &SwabOptions, seed: u64, truth: Option<&TrueSurface>) -> Result<SimulatedSwab, VolumeError> {
     let view = Vector3::from(opts.exposed_direction);
     if !(view.norm() > 0.0) || !(opts.coverage > 0.0 && opts.coverage <= 1.0) || opts.n_points == 0 {
@@ -451,6 +467,33 @@ pub fn simulate_swab_with(organ: &TriMesh, opts: &SwabOptions, seed: u64, truth:
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x7377_6162);
     let noise = Normal::new(0.0, opts.noise_sd_mm.max(0.0)).map_err(|e| VolumeError::Geometry(e.to_string()))?;
     let truth_pose = ground_truth_robot_from_image(seed);
+    let port = match opts.port_distance_mm {
+        Some(d) if d.is_finite() && d > 0.0 => Some(centre + view * d),
+        Some(d) => return Err(VolumeError::Geometry(format!("swab: port distance {d} mm must be positive"))),
+        None => None,
+    };
+    if !(opts.wrist_tilt_deg >= 0.0 && opts.wrist_tilt_deg <= 80.0) {
+        return Err(VolumeError::Geometry(format!("swab: wrist tilt {}° must be in [0, 80]", opts.wrist_tilt_deg)));
+    }
+    // The shaft's axis at a (true) contact point.
+    let shaft_at = |p: &Point3| port.map_or(-view, |o| (p - o).try_normalize(1e-12).unwrap_or(-view));
+    // The wrist's tilt of each point, from a stream of its own (the other draws are the same
+    // with or without it): cos θ uniform in [cos tilt, 1], azimuth uniform.
+    let tilts: Vec<(f64, f64)> = {
+        let mut wr = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x7772_6973_74);
+        let c0 = opts.wrist_tilt_deg.to_radians().cos();
+        (0..opts.n_points).map(|_| if opts.wrist_tilt_deg > 0.0 { ((1.0 - (1.0 - c0) * wr.random::<f64>()).clamp(-1.0, 1.0).acos(), 2.0 * std::f64::consts::PI * wr.random::<f64>()) } else { (0.0, 0.0) }).collect()
+    };
+    let axis_of = |j: usize, p: &Point3| {
+        let s = shaft_at(p);
+        let (theta, phi) = tilts[j];
+        if theta == 0.0 {
+            return s;
+        }
+        let u = s.cross(&Vector3::new(1.0, 0.0, 0.0)).try_normalize(1e-6).unwrap_or_else(|| s.cross(&Vector3::new(0.0, 1.0, 0.0)).normalize());
+        let v = s.cross(&u);
+        (s * theta.cos() + (u * phi.cos() + v * phi.sin()) * theta.sin()).normalize()
+    };
     let (pts, points_robot) = match truth {
         None => {
             let pts = organ.sample_surface(opts.n_points, in_patch, &mut rng);
@@ -462,7 +505,6 @@ pub fn simulate_swab_with(organ: &TriMesh, opts: &SwabOptions, seed: u64, truth:
             if !(r.axial_noise_factor >= 0.0 && r.axial_noise_factor.is_finite() && r.tool_offset_mm.is_finite()) {
                 return Err(VolumeError::Geometry("swab: axial noise factor must be ≥ 0 and the tool offset finite".into()));
             }
-            let axis = -view;
             let mut pts = Vec::with_capacity(opts.n_points);
             let mut tries = 0;
             while pts.len() < opts.n_points {
@@ -479,8 +521,10 @@ pub fn simulate_swab_with(organ: &TriMesh, opts: &SwabOptions, seed: u64, truth:
             }
             let robot = pts
                 .iter()
-                .map(|p| {
+                .enumerate()
+                .map(|(j, p)| {
                     let on = r.deformation.map_or(*p, |d| d.apply(p));
+                    let axis = axis_of(j, p);
                     let e = Vector3::new(noise.sample(&mut rng), noise.sample(&mut rng), noise.sample(&mut rng));
                     // Stretch the component along the tool axis.
                     let e = e + axis * (e.dot(&axis) * (r.axial_noise_factor - 1.0));
@@ -496,7 +540,8 @@ pub fn simulate_swab_with(organ: &TriMesh, opts: &SwabOptions, seed: u64, truth:
     let c = crate::registration::centroid(&pts);
     let err = rigid_about(&c, &(rand_dir(&mut rng) * opts.guess_error_deg.to_radians()), &(rand_dir(&mut rng) * opts.guess_error_mm));
     let initial_guess = err * truth_pose.inverse();
-    Ok(SimulatedSwab { points_robot, robot_from_image: truth_pose, initial_guess, patch_triangles, patch_area_mm2: patch_area, exposed_area_mm2: exposed_area })
+    let tool_axes_robot = pts.iter().enumerate().map(|(j, p)| truth_pose.rotation * axis_of(j, p)).collect();
+    Ok(SimulatedSwab { points_robot, tool_axes_robot, robot_from_image: truth_pose, initial_guess, patch_triangles, patch_area_mm2: patch_area, exposed_area_mm2: exposed_area })
 }
 
 #[cfg(test)]

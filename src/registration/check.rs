@@ -37,7 +37,7 @@ use crate::error::RegistrationError;
 use crate::math::{Iso3, Point3, Vector3};
 use crate::mesh::TriMesh;
 use crate::registration::ensemble::mix_seed;
-use crate::registration::icp::{icp, IcpOptions};
+use crate::registration::icp::{icp_batch_with, IcpOptions, ToolAxes};
 use crate::registration::target::Target;
 
 /// What to do with a swab the model does not explain.
@@ -114,8 +114,12 @@ pub struct ModelCheck {
     pub p_value: f64,
     pub level: f64,
     pub simulations: usize,
-    /// The noise σ̂ the simulations used (mm).
+    /// The noise σ̂ the simulations used (mm; along the surface normal on average).
     pub sigma_mm: f64,
+    /// With the tool's orientations: the noise's σ across and along the tool axis (mm) that
+    /// the residuals imply, the shape the simulations drew (`None`: isotropic σ̂).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub noise_shape_mm: Option<[f64; 2]>,
     /// The signed mean residual (mm; positive: the swab lies outside the surface).
     pub mean_residual_mm: f64,
     /// RMS of the residuals' quadratic trend in position (mm).
@@ -224,6 +228,29 @@ impl Design {
     }
 }
 
+/// The noise's σ across and along the tool axis that the residuals `r` at surface points `q`
+/// imply: the least-squares line of r² against (a·n)² (intercept σ_c², slope σ_a² − σ_c²),
+/// both variances floored at (σ̂/10)² and scaled so that their mean normal variance is σ̂².
+/// `None` when (a·n)² hardly varies (the axis keeps one angle to the surface: the shape
+/// cannot be told, isotropic stands).
+fn noise_shape(r: &[f64], q: &[Point3], axes: &[Vector3], normal_at: &dyn Fn(&Point3) -> Vector3, sigma: f64) -> Option<(f64, f64)> {
+    let x: Vec<f64> = q.iter().zip(axes).map(|(p, a)| a.dot(&normal_at(p)).powi(2)).collect();
+    let n = x.len() as f64;
+    let mx = x.iter().sum::<f64>() / n;
+    let my = r.iter().map(|v| v * v).sum::<f64>() / n;
+    let sxx = x.iter().map(|v| (v - mx).powi(2)).sum::<f64>();
+    if !(sxx / n > 1e-3) {
+        return None;
+    }
+    let sxy = x.iter().zip(r).map(|(v, e)| (v - mx) * (e * e - my)).sum::<f64>();
+    let b = sxy / sxx;
+    let floor = (0.1 * sigma).powi(2);
+    let vc = (my - b * mx).max(floor);
+    let va = (vc + b).max(floor);
+    let scale = sigma * sigma / x.iter().map(|v| vc + (va - vc) * v).sum::<f64>().max(1e-300) * n;
+    Some(((vc * scale).sqrt(), (va * scale).sqrt()))
+}
+
 /// The signed residual of a registered point: its distance to the surface, positive when it
 /// lies outside (on the side of the nearest surface vertex's outward normal).
 fn signed_residuals(points: &[Point3], target: &dyn Target, normal_at: &dyn Fn(&Point3) -> Vector3) -> (Vec<f64>, Vec<Point3>) {
@@ -242,9 +269,12 @@ fn signed_residuals(points: &[Point3], target: &dyn Target, normal_at: &dyn Fn(&
 /// the module's documentation). `surface` gives the outward normals for the residuals' sign;
 /// `target` and `icp_opts` are the registration's own; `seed` makes it reproducible.
 /// With a surface offset estimated (`icp_opts.surface_offset_prior_mm`), the residuals are
-/// taken about it: `surface_offset_mm` the nominal fit's, each simulation's its own.
+/// taken about it: `surface_offset_mm` the nominal fit's, each simulation's its own. With a
+/// tool-tip offset estimated (`icp_opts.tool_offset_prior_mm` and `tool.0` the tool axes,
+/// robot frame), the points are taken where the tip touched, `tool.1` (the fit's ℓ) back
+/// along the axis, and each simulation estimates its own.
 #[allow(clippy::too_many_arguments)]
-pub fn check(swab_robot: &[Point3], image_from_robot: &Iso3, surface_offset_mm: f64, target: &dyn Target, surface: &TriMesh, icp_opts: &IcpOptions, opts: &CheckOptions, seed: u64) -> Result<ModelCheck, RegistrationError> {
+pub fn check(swab_robot: &[Point3], image_from_robot: &Iso3, surface_offset_mm: f64, tool: (&[Vector3], f64), target: &dyn Target, surface: &TriMesh, icp_opts: &IcpOptions, opts: &CheckOptions, seed: u64) -> Result<ModelCheck, RegistrationError> {
     opts.validate().map_err(|e| RegistrationError::Invalid(format!("registration.model_check: {e}")))?;
     let n = swab_robot.len();
     if n < 12 {
@@ -252,26 +282,50 @@ pub fn check(swab_robot: &[Point3], image_from_robot: &Iso3, surface_offset_mm: 
     }
     let vn = surface.nearest_vertex_normal().ok_or_else(|| RegistrationError::Invalid("model check: the surface has no vertices".into()))?;
     let normal_at = |q: &Point3| vn.at(q);
-    let registered: Vec<Point3> = swab_robot.iter().map(|p| image_from_robot * p).collect();
+    let (axes_robot, tool_offset_mm) = tool;
+    let oriented = axes_robot.len() == n;
+    let with_tool = icp_opts.tool_offset_prior_mm.is_some() && oriented;
+    // The tool axes in the image frame (for the noise's shape; and the tool offset's, when
+    // it is estimated).
+    let tool_axes: Vec<Vector3> = if oriented { axes_robot.iter().map(|a| image_from_robot.rotation * a).collect() } else { Vec::new() };
+    let axes: &[Vector3] = if with_tool { &tool_axes } else { &[] };
+    let registered: Vec<Point3> = swab_robot.iter().enumerate().map(|(j, p)| image_from_robot * p - axes.get(j).map_or(Vector3::zeros(), |a| a * tool_offset_mm)).collect();
     let (mut r, on_surface) = signed_residuals(&registered, target, &normal_at);
     r.iter_mut().for_each(|x| *x -= surface_offset_mm);
     let sse = r.iter().map(|x| x * x).sum::<f64>();
     let sigma = (sse / (n as f64 - 6.0).max(1.0)).sqrt().max(1e-6);
     let design = Design::new(&on_surface, opts.neighbours)?;
     let (observed, trend_rms) = design.statistics(&r);
-    let noise = Normal::new(0.0, sigma).map_err(|_| RegistrationError::Diverged)?;
-    // The null: white isotropic noise of σ̂ at the same surface points, in the same order,
+    let noise = Normal::new(0.0, 1.0).map_err(|_| RegistrationError::Diverged)?;
+    // The noise's shape: isotropic σ̂, or with the tool's orientations σ_c across and σ_a
+    // along each point's axis, as the residuals imply them (a tool is noisier along its axis
+    // than across it; the normal residual's variance is σ_c² + (σ_a² − σ_c²)(a·n)²).
+    let shape = if oriented { noise_shape(&r, &on_surface, &tool_axes, &normal_at, sigma) } else { None };
+    let (sc, sa) = shape.unwrap_or((sigma, sigma));
+    let draw = |j: usize, rng: &mut rand_chacha::ChaCha8Rng| {
+        let g = Vector3::new(noise.sample(rng), noise.sample(rng), noise.sample(rng));
+        match tool_axes.get(j).filter(|_| shape.is_some()) {
+            Some(a) => g * sc + a * (g.dot(a) * (sa - sc)),
+            None => g * sigma,
+        }
+    };
+    // The null: white noise of that shape at the same surface points, in the same order,
     // registered the same way (from the truth: the fit's basin is not in question here).
     let null: Vec<[f64; 4]> = (0..opts.simulations)
         .into_par_iter()
         .map(|b| {
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(mix_seed(seed ^ 0x0063_6865_636b, b as u64));
-            let sim: Vec<Point3> = on_surface.iter().map(|q| q + Vector3::new(noise.sample(&mut rng), noise.sample(&mut rng), noise.sample(&mut rng))).collect();
-            let fit = icp(&sim, target, &Iso3::identity(), icp_opts)?;
-            let moved: Vec<Point3> = sim.iter().map(|p| fit.transform * p).collect();
-            let (mut rs, _) = signed_residuals(&moved, target, &normal_at);
+            let sim: Vec<Point3> = on_surface.iter().enumerate().map(|(j, q)| q + draw(j, &mut rng)).collect();
+            let tools = [ToolAxes { axes, ..Default::default() }];
+            let fit = icp_batch_with(&[&sim], &tools, target, &Iso3::identity(), icp_opts).pop().unwrap_or(Err(RegistrationError::Diverged))?;
+            let moved: Vec<Point3> = sim.iter().enumerate().map(|(j, p)| fit.transform * (p - axes.get(j).map_or(Vector3::zeros(), |a| a * fit.tool_offset_mm))).collect();
+            let (mut rs, q) = signed_residuals(&moved, target, &normal_at);
             rs.iter_mut().for_each(|x| *x -= fit.surface_offset_mm);
-            Ok(design.statistics(&rs).0)
+            // The statistics at the simulation's own closest points, as the observation's are at
+            // its own: a point's closest point moves with its noise (along a tilted tool axis
+            // the tangential shift goes with the normal residual), and fixed positions would
+            // miss that coupling.
+            Ok(Design::new(&q, opts.neighbours)?.statistics(&rs).0)
         })
         .collect::<Result<_, RegistrationError>>()?;
     let total = (opts.simulations + 1) as f64;
@@ -300,7 +354,7 @@ pub fn check(swab_robot: &[Point3], image_from_robot: &Iso3, surface_offset_mm: 
         })
         .collect();
     let mean = r.iter().sum::<f64>() / n as f64;
-    Ok(ModelCheck { consistent: p_value > opts.level, p_value, level: opts.level, simulations: opts.simulations, sigma_mm: sigma, mean_residual_mm: mean, trend_rms_mm: trend_rms, statistics })
+    Ok(ModelCheck { consistent: p_value > opts.level, p_value, level: opts.level, simulations: opts.simulations, sigma_mm: sigma, noise_shape_mm: shape.map(|(c, a)| [c, a]), mean_residual_mm: mean, trend_rms_mm: trend_rms, statistics })
 }
 
 #[cfg(test)]
@@ -324,7 +378,7 @@ mod tests {
         let target = MeshTarget::new(s).unwrap();
         let icp_opts = IcpOptions::default();
         let nominal = register_nominal(points_robot, &target, guess, &[], &[], &icp_opts, &NominalOptions::default()).unwrap();
-        check(points_robot, &nominal.image_from_robot, nominal.fit.surface_offset_mm, &target, s, &icp_opts, &CheckOptions { simulations: sims, level: 0.05, ..Default::default() }, seed).unwrap()
+        check(points_robot, &nominal.image_from_robot, nominal.fit.surface_offset_mm, (&[], 0.0), &target, s, &icp_opts, &CheckOptions { simulations: sims, level: 0.05, ..Default::default() }, seed).unwrap()
     }
 
     /// Swabs that keep the model: the flag rate is the level. 200 white-noise swabs on the
@@ -343,6 +397,38 @@ mod tests {
         let rate = flagged.iter().filter(|&&f| f).count();
         eprintln!("{rate} of 200 white-noise swabs flagged at level 0.05");
         assert!((1..=21).contains(&rate), "{rate} of 200 white-noise swabs flagged at level 0.05");
+    }
+
+    /// A tool that is 3× noisier along its axis than across it, the axis turning through the
+    /// port (the model's noise, of another shape): with the orientations the simulations draw
+    /// the shape the residuals imply, at their own closest points, and 60 such swabs checked
+    /// at level 0.05 are flagged at most 8 times (the binomial's 99.5 % upper end at 5 %);
+    /// before both (isotropic draws at fixed positions) this case was flagged 35 % of the
+    /// time in `validate`. The estimated shape is near the truth (1 mm across, 3 mm along).
+    #[test]
+    fn a_tool_noisier_along_its_axis_is_not_flagged_with_its_orientations() {
+        let s = surface();
+        let target = MeshTarget::new(s).unwrap();
+        let icp_opts = IcpOptions::default();
+        let mut flagged = 0;
+        let mut shapes = Vec::new();
+        for k in 0..60u64 {
+            let clean = simulate_swab(s, &SwabOptions { n_points: 200, noise_sd_mm: 0.0, ..Default::default() }, 2000 + k).unwrap();
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(k);
+            let g = Normal::new(0.0, 1.0).unwrap();
+            let pts: Vec<Point3> = clean.points_robot.iter().zip(&clean.tool_axes_robot).map(|(p, a)| {
+                let e = Vector3::new(g.sample(&mut rng), g.sample(&mut rng), g.sample(&mut rng));
+                p + e + a * (e.dot(a) * 2.0)
+            }).collect();
+            let nominal = register_nominal(&pts, &target, &clean.initial_guess, &[], &[], &icp_opts, &NominalOptions::default()).unwrap();
+            let c = check(&pts, &nominal.image_from_robot, 0.0, (&clean.tool_axes_robot, 0.0), &target, s, &icp_opts, &CheckOptions { simulations: 39, level: 0.05, ..Default::default() }, k).unwrap();
+            flagged += usize::from(!c.consistent);
+            shapes.push(c.noise_shape_mm.unwrap());
+        }
+        let mean = |i: usize| shapes.iter().map(|s| s[i]).sum::<f64>() / shapes.len() as f64;
+        eprintln!("{flagged} of 60 flagged; shape {:.2} across, {:.2} along", mean(0), mean(1));
+        assert!(flagged <= 8, "{flagged} of 60 axis-noise swabs flagged at level 0.05");
+        assert!((mean(0) - 1.0).abs() < 0.5 && (mean(1) - 3.0).abs() < 0.6, "shape {:.2} across, {:.2} along", mean(0), mean(1));
     }
 
     /// What white noise does not make: the swab on a surface 1 mm outside the segmented one

@@ -18,7 +18,7 @@ use serde::Serialize;
 
 use crate::error::{InputError, OutputError, RegistrationError};
 use crate::math::{iso_from_matrix, rigid_about, Iso3, Matrix4, Point3, Vector3};
-use crate::registration::icp::{icp_batch, IcpOptions};
+use crate::registration::icp::{icp_batch_with, IcpOptions, ToolAxes};
 use crate::registration::target::Target;
 
 /// What the ensemble draws for each member, resolved for one swab (the configuration is
@@ -46,6 +46,10 @@ pub struct EnsembleOptions {
     pub segmentation_offset_sd_mm: f64,
     /// Unit surface normals at the swab points (needed when `segmentation_offset_sd_mm` > 0).
     pub surface_normals: Vec<Vector3>,
+    /// The tool axis at each swab point (unit, image frame: the robot-frame axes turned by the
+    /// nominal registration), for the tool-tip offset each member re-estimates
+    /// ([`IcpOptions::tool_offset_prior_mm`]); empty: no orientations.
+    pub tool_axes: Vec<Vector3>,
     /// Other minima of the nominal registration ([`crate::registration::Nominal::rival_starts`]):
     /// every member is also registered from each (its re-noised swab moved by S, no
     /// perturbation) and keeps the fit with the lowest RMSE, so the ensemble sees a rival
@@ -65,6 +69,7 @@ impl Default for EnsembleOptions {
             tool_offset_sd_mm: 0.0,
             segmentation_offset_sd_mm: 0.0,
             surface_normals: Vec::new(),
+            tool_axes: Vec::new(),
             rival_starts: Vec::new(),
         }
     }
@@ -99,6 +104,11 @@ pub fn mix_seed(master: u64, index: u64) -> u64 {
 /// Member i's starting swab: the swab with fresh noise (and bootstrap resampling), moved by
 /// its perturbation P_i about `center`. Returns the points, P_i and P_i's parameters.
 pub fn member_start(i: usize, swab_image: &[Point3], center: &Point3, opts: &EnsembleOptions, seed: u64) -> Result<(Vec<Point3>, Iso3, [f64; 6]), RegistrationError> {
+    member_draw(i, swab_image, center, opts, seed).map(|(pts, p, params, _)| (pts, p, params))
+}
+
+/// [`member_start`] and the swab point each of its points was drawn from.
+fn member_draw(i: usize, swab_image: &[Point3], center: &Point3, opts: &EnsembleOptions, seed: u64) -> Result<(Vec<Point3>, Iso3, [f64; 6], Vec<usize>), RegistrationError> {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(mix_seed(seed, i as u64));
     let noise = Normal::new(0.0, opts.noise_sd_mm.max(0.0)).map_err(|_| RegistrationError::Diverged)?;
     let n = swab_image.len();
@@ -135,7 +145,24 @@ pub fn member_start(i: usize, swab_image: &[Point3], center: &Point3, opts: &Ens
     let rv = Vector3::new(params[0], params[1], params[2]).map(f64::to_radians);
     let p = rigid_about(center, &rv, &Vector3::new(params[3], params[4], params[5]));
     let perturbed: Vec<Point3> = pts.iter().map(|q| p * q).collect();
-    Ok((perturbed, p, params))
+    Ok((perturbed, p, params, sources))
+}
+
+/// Member i's tool axes (its points' axes turned by its perturbation) and the centres of its
+/// offsets' priors, each drawn from its prior N(0, τ²) (randomise-then-optimise: with the
+/// fresh noise, the member's offsets are then draws from their posterior, not the posterior
+/// mean again), from a stream of its own so that the rest of the member is the same draw with
+/// the estimation on or off.
+fn member_offsets(i: usize, sources: &[usize], p: &Iso3, opts: &EnsembleOptions, icp_opts: &IcpOptions, seed: u64) -> (Vec<Vector3>, f64, f64) {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(mix_seed(seed ^ 0x6f66_6673_6574, i as u64));
+    let mut draw = |tau: Option<f64>| tau.and_then(|t| Normal::new(0.0, t).ok()).map_or(0.0, |d| d.sample(&mut rng));
+    let surface = draw(icp_opts.surface_offset_prior_mm);
+    let with_axes = icp_opts.tool_offset_prior_mm.is_some() && !opts.tool_axes.is_empty() && sources.iter().all(|&k| k < opts.tool_axes.len());
+    if !with_axes {
+        return (Vec::new(), surface, 0.0);
+    }
+    let tool = draw(icp_opts.tool_offset_prior_mm);
+    (sources.iter().map(|&k| p.rotation * opts.tool_axes[k]).collect(), surface, tool)
 }
 
 /// Members registered together in lockstep ([`icp_batch`]): consecutive closest-point
@@ -155,12 +182,14 @@ fn run_members<T: Target + ?Sized>(
     seed: u64,
     expected_rmse: f64,
 ) -> Vec<Result<Member, RegistrationError>> {
-    let starts: Result<Vec<_>, _> = indices.iter().map(|&i| member_start(i, swab_image, center, opts, seed)).collect();
+    let starts: Result<Vec<_>, _> = indices.iter().map(|&i| member_draw(i, swab_image, center, opts, seed)).collect();
     let starts = match starts {
         Ok(s) => s,
         Err(e) => return vec![Err(e)],
     };
-    let (mut sources, moves): (Vec<_>, Vec<_>) = starts.into_iter().map(|(pts, p, params)| (pts, (p, params))).unzip();
+    let estimates = icp_opts.surface_offset_prior_mm.is_some() || (icp_opts.tool_offset_prior_mm.is_some() && !opts.tool_axes.is_empty());
+    let offsets: Vec<(Vec<Vector3>, f64, f64)> = if estimates { indices.iter().zip(&starts).map(|(&i, (_, p, _, src))| member_offsets(i, src, p, opts, icp_opts, seed)).collect() } else { Vec::new() };
+    let (mut sources, moves): (Vec<_>, Vec<_>) = starts.into_iter().map(|(pts, p, params, _)| (pts, (p, params))).unzip();
     // The rival starts: each member's swab without its perturbation (P⁻¹ undoes it), moved by S.
     let n = sources.len();
     for s in &opts.rival_starts {
@@ -170,7 +199,19 @@ fn run_members<T: Target + ?Sized>(
             sources.push(moved);
         }
     }
-    let mut fits = icp_batch(&sources, target, &Iso3::identity(), icp_opts);
+    // A rival start's copy keeps its member's axes turned back by P⁻¹ and on by S.
+    let mut axes_of: Vec<Vec<Vector3>> = offsets.iter().map(|o| o.0.clone()).collect();
+    for s in &opts.rival_starts {
+        for k in 0..offsets.len() {
+            let back = (*s * moves[k].0.inverse()).rotation;
+            axes_of.push(offsets[k].0.iter().map(|a| back * a).collect());
+        }
+    }
+    let tools: Vec<ToolAxes> = axes_of.iter().enumerate().map(|(k, a)| {
+        let o = &offsets[k % n.max(1)];
+        ToolAxes { axes: a, surface_prior_mean_mm: o.1, tool_prior_mean_mm: o.2 }
+    }).collect();
+    let mut fits = icp_batch_with(&sources, &tools, target, &Iso3::identity(), icp_opts);
     let rivals = fits.split_off(n);
     moves
         .iter()

@@ -46,6 +46,13 @@ pub struct IcpOptions {
     /// indenting the tissue), under a N(0, τ²) prior of this τ (mm): where the swab cannot
     /// tell d from a translation the prior holds it. `None`: no offset (d = 0).
     pub surface_offset_prior_mm: Option<f64>,
+    /// Point-to-plane only, and only for a swab with tool orientations ([`ToolAxes`]):
+    /// estimate, jointly with the pose, a constant tool-tip offset ℓ along the tool axis (the
+    /// tip reported ℓ deeper than it touched: a tool-tip calibration error), under a N(0, τ²)
+    /// prior of this τ (mm). A tool axis that hardly turns during the swab moves every point
+    /// alike, and the prior holds ℓ. `None`: no tool offset (ℓ = 0).
+    #[serde(default)]
+    pub tool_offset_prior_mm: Option<f64>,
 }
 
 impl Default for IcpOptions {
@@ -58,6 +65,7 @@ impl Default for IcpOptions {
             tol_rmse_relative: None,
             max_correspondence_mm: None,
             surface_offset_prior_mm: None,
+            tool_offset_prior_mm: None,
         }
     }
 }
@@ -89,6 +97,22 @@ pub struct IcpResult {
     /// when not estimated) and its posterior standard deviation (NaN when not estimated).
     pub surface_offset_mm: f64,
     pub surface_offset_sd_mm: f64,
+    /// The estimated tool-tip offset ℓ along the tool axis (mm, positive: the tip reported
+    /// deeper than it touched; 0 when not estimated) and its posterior standard deviation
+    /// (NaN when not estimated).
+    pub tool_offset_mm: f64,
+    pub tool_offset_sd_mm: f64,
+}
+
+/// What one registration's source brings for the tool-tip offset: the tool axis at each point
+/// (unit, in the source's frame, pointing from the tool into the tissue) and the centres of
+/// the offsets' priors (0 for a nominal fit; drawn from the prior for an ensemble member, so
+/// that its estimates are draws from the posterior: randomise-then-optimise).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct ToolAxes<'a> {
+    pub axes: &'a [Vector3],
+    pub surface_prior_mean_mm: f64,
+    pub tool_prior_mean_mm: f64,
 }
 
 /// Closed-form least-squares rigid transform mapping `src[i]` onto `dst[i]` (Kabsch).
@@ -135,6 +159,10 @@ struct Run {
     /// The surface offset estimate and its posterior standard deviation.
     offset: f64,
     offset_sd: f64,
+    /// The tool-tip offset estimate, its posterior sd, and the rotated tool axes of the inliers.
+    tool: f64,
+    tool_sd: f64,
+    axes: Vec<Vector3>,
 }
 
 impl Run {
@@ -152,6 +180,23 @@ impl Run {
             tv: Vector3::zeros(),
             offset: 0.0,
             offset_sd: f64::NAN,
+            tool: 0.0,
+            tool_sd: f64::NAN,
+            axes: Vec::new(),
+        }
+    }
+
+    fn result(&self, it: usize, converged: bool) -> IcpResult {
+        IcpResult {
+            transform: self.t,
+            rmse_mm: self.rmse,
+            iterations: it,
+            converged,
+            inliers: self.inliers,
+            surface_offset_mm: self.offset,
+            surface_offset_sd_mm: self.offset_sd,
+            tool_offset_mm: self.tool,
+            tool_offset_sd_mm: self.tool_sd,
         }
     }
 
@@ -166,7 +211,12 @@ impl Run {
 
     /// Source point `j` (the dominant cost: the closest-point query).
     #[inline]
-    fn correspond<T: Target + ?Sized>(&mut self, j: usize, p: &Point3, target: &T, max_d2: f64, offset: bool) {
+    fn correspond<T: Target + ?Sized>(&mut self, j: usize, p: &Point3, target: &T, max_d2: f64, offset: bool, axis: Option<&Vector3>) {
+        // The tip where it touched: ℓ back along the tool axis.
+        let (p, ra) = match axis {
+            Some(a) => (p - a * self.tool, self.rm * a),
+            None => (*p, Vector3::zeros()),
+        };
         let x = Point3::from(self.rm * p.coords + self.tv);
         let (q, n) = if offset { target.closest_outward(&x, &mut self.hints[j]) } else { target.closest_hinted(&x, &mut self.hints[j]) };
         let d2 = (x - q).norm_squared();
@@ -177,53 +227,66 @@ impl Run {
             self.moved[self.inliers] = x;
             self.matched[self.inliers] = q;
             self.normals[self.inliers] = n;
+            if axis.is_some() {
+                self.axes[self.inliers] = ra;
+            }
             self.inliers += 1;
         }
     }
 
-    /// End iteration `it` over `n` source points: the result when ICP stops here.
-    fn finish(&mut self, it: usize, n: usize, opts: &IcpOptions, tol_rmse: f64) -> Option<Result<IcpResult, RegistrationError>> {
+    /// End iteration `it` over `n` source points: the result when ICP stops here. `extra`:
+    /// the tool axes are in use; `means`: the priors' centres (surface, tool).
+    fn finish(&mut self, it: usize, n: usize, opts: &IcpOptions, tol_rmse: f64, tool: bool, means: (f64, f64)) -> Option<Result<IcpResult, RegistrationError>> {
         let prev_rmse = self.rmse;
         self.rmse = (self.sse / n as f64).sqrt();
         let (rmse, inliers) = (self.rmse, self.inliers);
-        let (surface_offset_mm, surface_offset_sd_mm) = (self.offset, self.offset_sd);
         if (prev_rmse - rmse).abs() <= tol_rmse * rmse {
-            return Some(Ok(IcpResult { transform: self.t, rmse_mm: rmse, iterations: it, converged: true, inliers, surface_offset_mm, surface_offset_sd_mm }));
+            return Some(Ok(self.result(it, true)));
         }
         if inliers < 6 {
-            return Some(Ok(IcpResult { transform: self.t, rmse_mm: rmse, iterations: it, converged: false, inliers, surface_offset_mm, surface_offset_sd_mm }));
+            return Some(Ok(self.result(it, false)));
         }
-        let mut d_offset = 0.0;
-        let delta = match (opts.metric, opts.surface_offset_prior_mm) {
-            (IcpMetric::PointToPoint, _) => kabsch(&self.moved[..inliers], &self.matched[..inliers]),
-            (IcpMetric::PointToPlane, None) => point_to_plane_step(&self.moved[..inliers], &self.matched[..inliers], &self.normals[..inliers]),
-            (IcpMetric::PointToPlane, Some(tau)) => {
-                // The prior's weight in the normal equations is σ²/τ², σ² the current mean
+        let (mut d_offset, mut d_tool) = (0.0, 0.0);
+        let surface = opts.surface_offset_prior_mm;
+        let tool_tau = opts.tool_offset_prior_mm.filter(|_| tool);
+        let delta = match (opts.metric, surface, tool_tau) {
+            (IcpMetric::PointToPoint, _, _) => kabsch(&self.moved[..inliers], &self.matched[..inliers]),
+            (IcpMetric::PointToPlane, None, None) => point_to_plane_step(&self.moved[..inliers], &self.matched[..inliers], &self.normals[..inliers]),
+            (IcpMetric::PointToPlane, _, _) => {
+                // The priors' weight in the normal equations is σ²/τ², σ² the current mean
                 // squared residual (floored at (0.05 mm)²).
                 let sigma2 = (self.sse / n as f64).max(0.0025);
-                point_to_plane_offset_step(&self.moved[..inliers], &self.matched[..inliers], &self.normals[..inliers], self.offset, sigma2, tau).map(|(t, dd, sd)| {
-                    d_offset = dd;
-                    self.offset_sd = sd;
-                    t
+                let axes = if tool_tau.is_some() { Some(&self.axes[..inliers]) } else { None };
+                let priors = Priors { surface: surface.map(|t| (t, means.0)), tool: tool_tau.map(|t| (t, means.1)) };
+                point_to_plane_offsets_step(&self.moved[..inliers], &self.matched[..inliers], &self.normals[..inliers], axes, (self.offset, self.tool), sigma2, &priors).map(|s| {
+                    (d_offset, d_tool) = (s.d_surface, s.d_tool);
+                    if surface.is_some() {
+                        self.offset_sd = s.surface_sd;
+                    }
+                    if tool_tau.is_some() {
+                        self.tool_sd = s.tool_sd;
+                    }
+                    s.pose
                 })
             }
         };
         let Some(delta) = delta else { return Some(Err(RegistrationError::Diverged)) };
         self.offset += d_offset;
+        self.tool += d_tool;
         self.t = delta * self.t;
-        if !self.t.translation.vector.iter().all(|v| v.is_finite()) {
+        if !self.t.translation.vector.iter().all(|v| v.is_finite()) || !self.tool.is_finite() || !self.offset.is_finite() {
             return Some(Err(RegistrationError::Diverged));
         }
         let (ang, tr) = (delta.rotation.angle(), delta.translation.vector.norm());
-        if ang < opts.tol_rotation_rad && tr < opts.tol_translation_mm && d_offset.abs() < opts.tol_translation_mm {
-            return Some(Ok(IcpResult { transform: self.t, rmse_mm: rmse, iterations: it, converged: true, inliers, surface_offset_mm: self.offset, surface_offset_sd_mm: self.offset_sd }));
+        if ang < opts.tol_rotation_rad && tr < opts.tol_translation_mm && d_offset.abs() < opts.tol_translation_mm && d_tool.abs() < opts.tol_translation_mm {
+            return Some(Ok(self.result(it, true)));
         }
         None
     }
 
     /// The result after the last allowed iteration.
     fn capped(&self, opts: &IcpOptions) -> IcpResult {
-        IcpResult { transform: self.t, rmse_mm: self.rmse, iterations: opts.max_iterations, converged: false, inliers: self.inliers, surface_offset_mm: self.offset, surface_offset_sd_mm: self.offset_sd }
+        self.result(opts.max_iterations, false)
     }
 }
 
@@ -240,11 +303,25 @@ pub fn icp<T: Target + ?Sized>(source: &[Point3], target: &T, init: &Iso3, opts:
 /// arithmetic in the same order as it would alone: the same results bit for bit (a test
 /// compares them).
 pub fn icp_batch<S: AsRef<[Point3]>, T: Target + ?Sized>(sources: &[S], target: &T, init: &Iso3, opts: &IcpOptions) -> Vec<Result<IcpResult, RegistrationError>> {
+    icp_batch_with(sources, &[], target, init, opts)
+}
+
+/// [`icp_batch`] with the tool axes of each source (`tools[k]` for source k; empty, or axes
+/// of another length than the source: no tool offset for that source).
+pub fn icp_batch_with<S: AsRef<[Point3]>, T: Target + ?Sized>(sources: &[S], tools: &[ToolAxes], target: &T, init: &Iso3, opts: &IcpOptions) -> Vec<Result<IcpResult, RegistrationError>> {
     let max_d2 = opts.max_correspondence_mm.map_or(f64::INFINITY, |d| d * d);
     let tol_rmse = opts.rmse_tolerance();
     let offset = opts.metric == IcpMetric::PointToPlane && opts.surface_offset_prior_mm.is_some();
     let longest = sources.iter().map(|s| s.as_ref().len()).max().unwrap_or(0);
+    let none = ToolAxes::default();
+    let tool_of = |k: usize| tools.get(k).unwrap_or(&none);
+    let uses_tool: Vec<bool> = (0..sources.len()).map(|k| opts.metric == IcpMetric::PointToPlane && opts.tool_offset_prior_mm.is_some() && !sources[k].as_ref().is_empty() && tool_of(k).axes.len() == sources[k].as_ref().len()).collect();
     let mut runs: Vec<Run> = sources.iter().map(|s| Run::new(s.as_ref().len(), init)).collect();
+    for (k, r) in runs.iter_mut().enumerate() {
+        if uses_tool[k] {
+            r.axes = vec![Vector3::zeros(); sources[k].as_ref().len()];
+        }
+    }
     let mut results: Vec<Option<Result<IcpResult, RegistrationError>>> = sources.iter().map(|_| None).collect();
     let mut active: Vec<usize> = (0..sources.len()).collect();
     for it in 1..=opts.max_iterations {
@@ -257,51 +334,91 @@ pub fn icp_batch<S: AsRef<[Point3]>, T: Target + ?Sized>(sources: &[S], target: 
         for j in 0..longest {
             for &k in &active {
                 if let Some(p) = sources[k].as_ref().get(j) {
-                    runs[k].correspond(j, p, target, max_d2, offset);
+                    let axis = if uses_tool[k] { tool_of(k).axes.get(j) } else { None };
+                    runs[k].correspond(j, p, target, max_d2, offset, axis);
                 }
             }
         }
         for &k in &active {
-            results[k] = runs[k].finish(it, sources[k].as_ref().len(), opts, tol_rmse);
+            let t = tool_of(k);
+            results[k] = runs[k].finish(it, sources[k].as_ref().len(), opts, tol_rmse, uses_tool[k], (t.surface_prior_mean_mm, t.tool_prior_mean_mm));
         }
         active.retain(|&k| results[k].is_none());
     }
     results.into_iter().zip(&runs).map(|(r, run)| r.unwrap_or_else(|| Ok(run.capped(opts)))).collect()
 }
 
-/// One Gauss–Newton step of point-to-plane ICP with a surface offset: minimise
-/// Σ ((R x + t − q)·n − d)² + (σ²/τ²) d² over the pose and d, n the outward normals, from the
-/// current offset `d`. Returns the rigid update, the offset's update and its posterior
-/// standard deviation σ·√[(AᵀA + prior)⁻¹]_dd.
-fn point_to_plane_offset_step(x: &[Point3], q: &[Point3], n: &[Vector3], d: f64, sigma2: f64, tau: f64) -> Option<(Iso3, f64, f64)> {
-    type M7 = nalgebra::SMatrix<f64, 7, 7>;
-    type V7 = nalgebra::SVector<f64, 7>;
+/// The priors of the offsets a step estimates: (τ, centre) each, `None` when not estimated.
+struct Priors {
+    surface: Option<(f64, f64)>,
+    tool: Option<(f64, f64)>,
+}
+
+/// One step's updates: the pose, the offsets' updates and their posterior sds.
+struct OffsetsStep {
+    pose: Iso3,
+    d_surface: f64,
+    d_tool: f64,
+    surface_sd: f64,
+    tool_sd: f64,
+}
+
+/// One Gauss–Newton step of point-to-plane ICP with offsets: minimise
+/// Σ ((R x + t − q)·n − d − ℓ (R a)·n)² + (σ²/τ_d²)(d − m_d)² + (σ²/τ_ℓ²)(ℓ − m_ℓ)² over the
+/// pose, the surface offset d (n the outward normals) and the tool-tip offset ℓ along the
+/// rotated tool axes R a, from the current offsets `(d, ℓ)` (the moved points `x` include ℓ
+/// already). An offset without a prior is not estimated (its row is left out). Returns the
+/// rigid update, the offsets' updates and their posterior standard deviations
+/// σ·√[(AᵀA + prior)⁻¹]_kk.
+fn point_to_plane_offsets_step(x: &[Point3], q: &[Point3], n: &[Vector3], axes: Option<&[Vector3]>, (d, l): (f64, f64), sigma2: f64, priors: &Priors) -> Option<OffsetsStep> {
+    type M8 = nalgebra::SMatrix<f64, 8, 8>;
+    type V8 = nalgebra::SVector<f64, 8>;
     let c = x.iter().fold(Vector3::zeros(), |a, p| a + p.coords) / x.len() as f64;
-    let mut ata = M7::zeros();
-    let mut atb = V7::zeros();
-    for ((xi, qi), ni) in x.iter().zip(q).zip(n) {
+    let mut ata = M8::zeros();
+    let mut atb = V8::zeros();
+    let (with_d, with_l) = (priors.surface.is_some(), priors.tool.is_some() && axes.is_some());
+    for (i, ((xi, qi), ni)) in x.iter().zip(q).zip(n).enumerate() {
         let xc = xi.coords - c;
         let cr = xc.cross(ni);
-        let row = V7::from_column_slice(&[cr.x, cr.y, cr.z, ni.x, ni.y, ni.z, -1.0]);
-        let r = (qi - xi).dot(ni) + d;
+        let ld = match axes {
+            Some(a) if with_l => -a[i].dot(ni),
+            _ => 0.0,
+        };
+        let row = V8::from_column_slice(&[cr.x, cr.y, cr.z, ni.x, ni.y, ni.z, if with_d { -1.0 } else { 0.0 }, ld]);
+        let r = (qi - xi).dot(ni) + if with_d { d } else { 0.0 };
         ata += row * row.transpose();
         atb += row * r;
     }
-    let tr = ata.trace().max(1e-12);
+    let tr = (0..6).map(|k| ata[(k, k)]).sum::<f64>().max(1e-12);
     for k in 0..6 {
         ata[(k, k)] += 1e-9 * tr;
     }
-    let lambda = sigma2 / (tau * tau).max(1e-12);
-    ata[(6, 6)] += lambda;
-    atb[6] -= lambda * d;
+    for (k, prior, now) in [(6, priors.surface.filter(|_| with_d), d), (7, priors.tool.filter(|_| with_l), l)] {
+        match prior {
+            Some((tau, mean)) => {
+                let lambda = sigma2 / (tau * tau).max(1e-12);
+                ata[(k, k)] += lambda;
+                atb[k] -= lambda * (now - mean);
+            }
+            // Not estimated: the row is zero, the unit diagonal keeps its update at zero.
+            None => ata[(k, k)] = 1.0,
+        }
+    }
     let chol = ata.cholesky()?;
     let sol = chol.solve(&atb);
-    let var = chol.inverse()[(6, 6)] * sigma2;
+    let inv = chol.inverse();
+    let sd = |k: usize| (inv[(k, k)] * sigma2).max(0.0).sqrt();
     let w = Vector3::new(sol[0], sol[1], sol[2]);
     let tv = Vector3::new(sol[3], sol[4], sol[5]);
     let r = UnitQuat::from_scaled_axis(w);
     let t = c - r * c + tv;
-    Some((Iso3::from_parts(t.into(), r), sol[6], var.max(0.0).sqrt()))
+    Some(OffsetsStep {
+        pose: Iso3::from_parts(t.into(), r),
+        d_surface: if with_d { sol[6] } else { 0.0 },
+        d_tool: if with_l { sol[7] } else { 0.0 },
+        surface_sd: if with_d { sd(6) } else { f64::NAN },
+        tool_sd: if with_l { sd(7) } else { f64::NAN },
+    })
 }
 
 /// One Gauss–Newton step of point-to-plane ICP: minimise Σ ((R x + t − q)·n)² with R ≈ I + [ω]×.

@@ -36,11 +36,20 @@ impl Swab {
     /// axis from the mean axis (`None` without orientations). A tool-tip offset along the
     /// axis can be told from a translation only when this is large.
     pub fn tool_axis_spread_deg(&self) -> Option<f64> {
-        let q = self.orientations.as_ref()?;
-        let axes: Vec<Vector3> = q.iter().map(|r| r * Vector3::z()).collect();
-        let mean = axes.iter().fold(Vector3::zeros(), |a, v| a + v);
-        let m = mean.try_normalize(1e-12)?;
-        Some(axes.iter().map(|a| a.dot(&m).clamp(-1.0, 1.0).acos().to_degrees()).fold(0.0, f64::max))
+        self.orientations.as_ref()?;
+        crate::pipeline::axis_spread_deg(&self.tool_axes())
+    }
+
+    /// The tool axis at each point (the orientations' z axes; empty without orientations).
+    pub fn tool_axes(&self) -> Vec<Vector3> {
+        self.orientations.as_ref().map_or_else(Vec::new, |q| q.iter().map(|r| r * Vector3::z()).collect())
+    }
+
+    /// A swab whose orientations are the shortest rotations taking z onto `axes` (the roll
+    /// about the axis is not known and does not matter).
+    pub fn with_axes(points: Vec<Point3>, axes: &[Vector3]) -> Self {
+        let orientations = (axes.len() == points.len() && !axes.is_empty()).then(|| axes.iter().map(|a| UnitQuat::rotation_between(&Vector3::z(), a).unwrap_or_else(|| UnitQuat::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI))).collect());
+        Swab { points, orientations }
     }
 }
 

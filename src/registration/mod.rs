@@ -147,7 +147,29 @@ pub fn register_nominal(
     icp_opts: &IcpOptions,
     opts: &NominalOptions,
 ) -> Result<Nominal, RegistrationError> {
+    register_nominal_with(swab_robot, &[], target, guess, extra_starts, probes, icp_opts, opts)
+}
+
+/// [`register_nominal`] of a swab with the tool axis at each point (robot frame, unit, into
+/// the tissue; empty: no orientations), for the tool-tip offset
+/// (`icp_opts.tool_offset_prior_mm`).
+#[allow(clippy::too_many_arguments)]
+pub fn register_nominal_with(
+    swab_robot: &[Point3],
+    tool_axes: &[Vector3],
+    target: &dyn Target,
+    guess: &Iso3,
+    extra_starts: &[Iso3],
+    probes: &[Point3],
+    icp_opts: &IcpOptions,
+    opts: &NominalOptions,
+) -> Result<Nominal, RegistrationError> {
     use rayon::prelude::*;
+    if !tool_axes.is_empty() && tool_axes.len() != swab_robot.len() {
+        return Err(RegistrationError::Invalid(format!("{} tool axes for {} swab points", tool_axes.len(), swab_robot.len())));
+    }
+    let tool = icp::ToolAxes { axes: tool_axes, ..Default::default() };
+    let icp = |src: &[Point3], target: &dyn Target, init: &Iso3, o: &IcpOptions| icp::icp_batch_with(&[src], &[tool], target, init, o).pop().unwrap_or(Err(RegistrationError::Diverged));
     if swab_robot.len() < opts.min_points {
         return Err(RegistrationError::TooFewPoints { got: swab_robot.len(), need: opts.min_points });
     }
@@ -372,6 +394,43 @@ mod tests {
         let r = register_nominal(&swab.points_robot, &target, &swab.initial_guess, &extra, &[c], &IcpOptions::default(), &NominalOptions::default()).unwrap();
         assert!(error_at(&(r.image_from_robot * truth.inverse()), &c) < 1.0, "{} mm from the truth", error_at(&(r.image_from_robot * truth.inverse()), &c));
         assert!(r.minima.iter().skip(1).all(|m| m.flip_probability < 1e-3 || m.distance_mm <= 3.0), "{:?}", r.minima);
+    }
+
+    /// The tool-tip offset estimated with the pose from the tool's orientations: a swab taken
+    /// through a port 150 mm away (the axis turning with the point) whose tip is reported ℓ
+    /// deeper than it touched gives ℓ̂ within three of its stated standard deviations, a stated
+    /// deviation well below the prior's, and a pose error at the swab's centre at most half
+    /// the fit's without the estimate. With the axis held fixed the same offset is a
+    /// translation: the stated deviation stays near the prior's (the prior stands), never a
+    /// tight value the data cannot support.
+    #[test]
+    fn a_known_tool_offset_is_recovered_within_its_stated_uncertainty_when_the_axis_turns() {
+        let s = surface();
+        let opts = SwabOptions { noise_sd_mm: 0.5, n_points: 400, ..Default::default() };
+        let swab = simulate_swab(s, &opts, 21).unwrap();
+        let truth = swab.robot_from_image;
+        let target = MeshTarget::new(s).unwrap();
+        let spread = crate::pipeline::axis_spread_deg(&swab.tool_axes_robot).unwrap();
+        assert!(spread > 8.0, "the port's axes turn by {spread}°");
+        let c = centroid(&swab.points_robot.iter().map(|p| truth.inverse() * p).collect::<Vec<_>>());
+        let err = |t: &Iso3| (t * truth * c - c).norm();
+        let tau = 2.0;
+        for l_true in [1.5, -1.0] {
+            let moved: Vec<Point3> = swab.points_robot.iter().zip(&swab.tool_axes_robot).map(|(p, a)| p + a * l_true).collect();
+            let with = IcpOptions { tool_offset_prior_mm: Some(tau), ..Default::default() };
+            let r = register_nominal_with(&moved, &swab.tool_axes_robot, &target, &swab.initial_guess, &[], &[], &with, &NominalOptions::default()).unwrap();
+            let (l, sd) = (r.fit.tool_offset_mm, r.fit.tool_offset_sd_mm);
+            assert!((l - l_true).abs() < 3.0 * sd + 0.05 && sd < 0.5 * tau, "ℓ̂ {l} ± {sd} for {l_true}");
+            let without = register_nominal(&moved, &target, &swab.initial_guess, &[], &[], &IcpOptions::default(), &NominalOptions::default()).unwrap();
+            assert!(err(&r.image_from_robot) < 0.5 * err(&without.image_from_robot), "{l_true}: pose error {} with the estimate, {} without", err(&r.image_from_robot), err(&without.image_from_robot));
+            // The axes' count must match the points'.
+            assert!(register_nominal_with(&moved, &swab.tool_axes_robot[1..], &target, &swab.initial_guess, &[], &[], &with, &NominalOptions::default()).is_err());
+        }
+        // A fixed axis: ℓ is a translation, the prior stands.
+        let fixed = simulate_swab(s, &SwabOptions { port_distance_mm: None, ..opts }, 21).unwrap();
+        let moved: Vec<Point3> = fixed.points_robot.iter().zip(&fixed.tool_axes_robot).map(|(p, a)| p + a * 1.5).collect();
+        let r = register_nominal_with(&moved, &fixed.tool_axes_robot, &target, &fixed.initial_guess, &[], &[], &IcpOptions { tool_offset_prior_mm: Some(tau), ..Default::default() }, &NominalOptions::default()).unwrap();
+        assert!(r.fit.tool_offset_sd_mm > 0.8 * tau, "a fixed axis gave ℓ̂ {} ± {}", r.fit.tool_offset_mm, r.fit.tool_offset_sd_mm);
     }
 
     /// The surface offset estimated with the pose: a swab of a surface 1 mm outside the

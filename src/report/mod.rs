@@ -513,6 +513,7 @@ mod tests {
             noise: Config::default().ensemble.noise(1.0, 553),
             model_check: None,
             surface_offset: None,
+            tool_offset: None,
             tool_axis_spread_deg: None,
         }
     }
@@ -557,6 +558,7 @@ mod tests {
             p_value: 0.01,
             level: 0.01,
             simulations: 99,
+            noise_shape_mm: None,
             sigma_mm: 1.0,
             mean_residual_mm: 0.2,
             trend_rms_mm: 0.3,

@@ -344,6 +344,9 @@ fn scenario_config(config: &Config, opts: &ValidateOptions, sc: &Scenario) -> Re
     if sc.partial_volume_uncorrected {
         cfg.grid.tumor_partial_volume = false;
     }
+    if let Some(tau) = sc.tool_offset_prior_mm {
+        cfg.registration.icp.tool_offset_prior_mm = Some(tau);
+    }
     if let Some(s) = sc.sigma_as_given {
         cfg.ensemble.noise_sd_mm = NoiseSd::Mm(s);
         cfg.ensemble.noise_sd_from_residuals = false;

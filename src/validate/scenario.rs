@@ -68,6 +68,14 @@ pub struct Scenario {
     /// Swab points (`None`: the run's swab options).
     #[serde(default)]
     pub swab_points: Option<usize>,
+    /// The surgeon articulates the tool's wrist while swabbing: the tip's axis turns from the
+    /// shaft's by up to this angle (deg, [`crate::phantom::SwabOptions::wrist_tilt_deg`]).
+    #[serde(default)]
+    pub wrist_tilt_deg: f64,
+    /// Model setting: estimate the tool-tip offset along the tool axis with the pose, under a
+    /// prior of this σ (mm; `registration.icp.tool_offset_prior_mm`).
+    #[serde(default)]
+    pub tool_offset_prior_mm: Option<f64>,
 }
 
 /// Ranges of the initial guess's error at the swab: a translation of `mm[0]`–`mm[1]` in a
@@ -101,9 +109,16 @@ impl Scenario {
             partial_volume_uncorrected: false,
             guess_error: None,
             swab_points: None,
+            wrist_tilt_deg: 0.0,
+            tool_offset_prior_mm: None,
         }
     }
 }
+
+/// The wrist's tilt of `tool-offset-1mm-estimated` (deg).
+pub const TOOL_WRIST_TILT_DEG: f64 = 40.0;
+/// The tool-tip offset prior of `tool-offset-1mm-estimated` (mm).
+pub const TOOL_OFFSET_PRIOR_MM: f64 = 1.0;
 
 /// Five tumors: sizes 15–30 mm, spheres, an ellipsoid and lobulated ones, endophytic to
 /// mostly exophytic, at different sites of the exposed side.
@@ -160,6 +175,12 @@ pub fn scenarios() -> Vec<Scenario> {
         Scenario { reality: SwabReality { axial_noise_factor: 3.0, ..Default::default() }, ..b("anisotropic-3x", "swab noise 3× larger along the tool axis (3 mm) than across it (1 mm); σ from the residuals") },
         Scenario { reality: SwabReality { tool_offset_mm: 1.0, ..Default::default() }, expect_kept: false, ..b("tool-offset-1mm", "a constant 1 mm tool-tip calibration error along the tool axis, not in the model") },
         Scenario { reality: SwabReality { tool_offset_mm: 1.0, ..Default::default() }, tool_offset_sd_mm: 1.0, ..b("tool-offset-1mm-modelled", "the same, with ensemble.error_sources.tool_offset_sd_mm: 1.0") },
+        Scenario {
+            reality: SwabReality { tool_offset_mm: 1.0, ..Default::default() },
+            wrist_tilt_deg: TOOL_WRIST_TILT_DEG,
+            tool_offset_prior_mm: Some(TOOL_OFFSET_PRIOR_MM),
+            ..b("tool-offset-1mm-estimated", "the same 1 mm tool-tip error, a swab with the wrist articulated (the tip's axis within 40° of the shaft's), the offset estimated with the pose from the orientations (registration.icp.tool_offset_prior_mm: 1.0)")
+        },
         Scenario { deformation: Some((2.0, 40.0)), expect_kept: false, ..b("deformation-2mm", "tissue deformed between CT and surgery: a 2 mm, 40 mm-wavelength wave with its crest at the tumor") },
         Scenario { segmentation_offset_mm: 0.5, expect_kept: false, ..b("segmentation-dilated", "the segmented organ surface 0.5 mm outside the true one") },
         Scenario { segmentation_offset_mm: -0.5, expect_kept: false, ..b("segmentation-eroded", "the segmented organ surface 0.5 mm inside the true one") },

@@ -198,6 +198,7 @@ pub(crate) fn run_surgery(sc: &Scenario, worlds: &[World], cfg: &Config, opts: &
     if let Some(n) = sc.swab_points {
         swab_opts.n_points = n;
     }
+    swab_opts.wrist_tilt_deg = sc.wrist_tilt_deg;
     if let Some(g) = sc.guess_error {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(swab_seed ^ 0x6775_6573);
         swab_opts.guess_error_mm = g.mm[0] + (g.mm[1] - g.mm[0]) * rng.random::<f64>();
@@ -219,7 +220,7 @@ pub(crate) fn run_surgery(sc: &Scenario, worlds: &[World], cfg: &Config, opts: &
     let truth_image_from_robot = swab.robot_from_image.inverse();
     let mut plan_cfg = cfg.clone();
     plan_cfg.seed = cfg.seed.wrapping_add(7919 * s as u64);
-    let plan = Plan { case: w.plan_case.clone(), swab_robot: swab.points_robot, guess: swab.initial_guess, config: plan_cfg, truth: Some(truth_image_from_robot) };
+    let plan = Plan { case: w.plan_case.clone(), swab_robot: swab.points_robot, swab_axes: swab.tool_axes_robot, guess: swab.initial_guess, config: plan_cfg, truth: Some(truth_image_from_robot) };
     clock.lap(&mut prof, "swab");
 
     let refused = |reason: String, mut prof: SurgeryProfile, mut clock: Clock, phase: &str| {

@@ -85,7 +85,7 @@ pub(crate) fn build_world(sc: &Scenario, placement: &TumorPlacement, config: &Co
     // The plan's own region: the tumor at its source resolution, with the partial-volume
     // extent when the configuration asks for it (as every CLI and node computation does).
     let roi = plan_case.roi(grid)?;
-    let plan = Plan { case: plan_case.clone(), swab_robot: Vec::new(), guess: Iso3::identity(), config: config.clone(), truth: None };
+    let plan = Plan { case: plan_case.clone(), swab_robot: Vec::new(), swab_axes: Vec::new(), guess: Iso3::identity(), config: config.clone(), truth: None };
     let (target, _) = plan.target()?;
     Ok(World { plan_case, true_mesh, organ, tumor_samples, roi, target })
 }

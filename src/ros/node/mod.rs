@@ -258,7 +258,7 @@ pub fn compute(base: &PlanBase, job: Job, progress: &JobProgress) -> Result<Comp
     config.seed = seed;
     config.validate().map_err(|e| e.to_string())?;
     let swab_copy = swab_robot.clone();
-    let plan = Plan { case: base.case.clone(), swab_robot, guess: base.guess, config: config.clone(), truth: None };
+    let plan = Plan { case: base.case.clone(), swab_robot, swab_axes: Vec::new(), guess: base.guess, config: config.clone(), truth: None };
     let result = plan.run(progress).map_err(|e| e.to_string())?;
     let cancelled = || if progress.is_cancelled() { Err("cancelled".to_string()) } else { Ok(()) };
     cancelled()?;
