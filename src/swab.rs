@@ -5,7 +5,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::math::Point3;
+use crate::math::{Point3, UnitQuat, Vector3};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -34,6 +34,9 @@ pub struct ToolSample {
     pub stamp_ns: i64,
     pub frame_id: String,
     pub position_mm: Point3,
+    /// The tool's orientation (`robot_from_tool`, the tool axis its z axis), when the sample
+    /// carried a valid one.
+    pub orientation: Option<UnitQuat>,
 }
 
 /// What happened to a sample.
@@ -77,6 +80,7 @@ impl DropCounts {
 pub struct SwabRecorder {
     pub config: SwabFilterConfig,
     points: Vec<Point3>,
+    orientations: Vec<Option<UnitQuat>>,
     stamps_ns: Vec<i64>,
     frame: Option<String>,
     recording: bool,
@@ -86,7 +90,7 @@ pub struct SwabRecorder {
 impl SwabRecorder {
     pub fn new(config: SwabFilterConfig) -> Self {
         let frame = (!config.frame_id.is_empty()).then(|| config.frame_id.clone());
-        Self { config, points: Vec::new(), stamps_ns: Vec::new(), frame, recording: false, dropped: DropCounts::default() }
+        Self { config, points: Vec::new(), orientations: Vec::new(), stamps_ns: Vec::new(), frame, recording: false, dropped: DropCounts::default() }
     }
 
     pub fn set_recording(&mut self, on: bool) {
@@ -98,6 +102,15 @@ impl SwabRecorder {
     pub fn points(&self) -> &[Point3] {
         &self.points
     }
+    /// The tool axis at every point (the orientations' z axes), or empty unless every point
+    /// had an orientation.
+    pub fn tool_axes(&self) -> Vec<Vector3> {
+        if self.orientations.is_empty() || self.orientations.iter().any(Option::is_none) {
+            return Vec::new();
+        }
+        self.orientations.iter().flatten().map(|q| q * Vector3::z()).collect()
+    }
+
     pub fn frame(&self) -> Option<&str> {
         self.frame.as_deref()
     }
@@ -105,19 +118,21 @@ impl SwabRecorder {
     /// Forget the points (the frame choice and counts are reset too).
     pub fn clear(&mut self) {
         self.points.clear();
+        self.orientations.clear();
         self.stamps_ns.clear();
         self.frame = (!self.config.frame_id.is_empty()).then(|| self.config.frame_id.clone());
         self.dropped = DropCounts::default();
     }
 
     /// Restore points from a journal (already validated when first accepted).
-    pub fn restore(&mut self, frame: Option<String>, points: impl IntoIterator<Item = (i64, Point3)>) {
+    pub fn restore(&mut self, frame: Option<String>, points: impl IntoIterator<Item = (i64, Point3, Option<UnitQuat>)>) {
         if self.frame.is_none() {
             self.frame = frame;
         }
-        for (s, p) in points {
+        for (s, p, q) in points {
             self.stamps_ns.push(s);
             self.points.push(p);
+            self.orientations.push(q);
         }
     }
 
@@ -130,6 +145,7 @@ impl SwabRecorder {
                     self.frame = Some(s.frame_id.clone());
                 }
                 self.points.push(s.position_mm);
+                self.orientations.push(s.orientation);
                 self.stamps_ns.push(s.stamp_ns);
             }
             Verdict::NotRecording => self.dropped.not_recording += 1,
@@ -180,7 +196,7 @@ mod tests {
     use super::*;
 
     fn s(stamp: i64, frame: &str, x: f64) -> ToolSample {
-        ToolSample { stamp_ns: stamp, frame_id: frame.into(), position_mm: Point3::new(x, 0.0, 0.0) }
+        ToolSample { stamp_ns: stamp, frame_id: frame.into(), position_mm: Point3::new(x, 0.0, 0.0), orientation: None }
     }
 
     #[test]

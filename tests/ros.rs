@@ -414,7 +414,20 @@ fn a_real_rclpy_graph_on_fastdds_swabs_computes_and_receives_every_output() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let st = Command::new(root.join("scripts/setup-ros.sh")).status().expect("run scripts/setup-ros.sh");
     assert!(st.success(), "scripts/setup-ros.sh failed");
-    let r = &scenario("rclpy")["rclpy"];
+    let all = scenario("rclpy");
+    let r = &all["rclpy"];
+    // The swab of a deformed kidney (bags/phantom_swab_deformed): the model check's verdict
+    // "not explained" reaches rclpy in the reply, in words, and on both consoles' risk message;
+    // the consistent bag's verdict is asserted below.
+    let d = &all["rclpy_deformed"];
+    let dc = &d["compute"];
+    assert_eq!((dc["success"].as_bool(), dc["model_consistent"].as_bool()), (Some(true), Some(false)), "{dc}");
+    assert!(dc["message"].as_str().unwrap().contains(safemargin::registration::check::NOT_A_GUARANTEE), "{dc}");
+    for who in ["early", "late"] {
+        let m = &d[who]["margin_risk"];
+        assert_eq!((m["model_consistent"].as_bool(), m["model_check_p"].as_f64()), (Some(false), dc["model_check_p"].as_f64()), "deformed, {who}: {m}");
+        assert!(m["model_check"].as_str().unwrap().contains("INCONSISTENT"), "deformed, {who}: {m}");
+    }
     assert!(r["sent"]["/PSM1/measured_cp"].as_u64().unwrap() > 500, "{}", r["sent"]);
     for t in r["triggers"].as_array().unwrap() {
         assert_eq!(t[1], true, "{t}");
@@ -462,7 +475,7 @@ fn a_real_rclpy_graph_on_fastdds_swabs_computes_and_receives_every_output() {
     // The model check's verdict reaches rclpy: in the reply and on ~/margin_risk, the same
     // verdict and p-value, and in words on the latched risk message.
     let p = c["model_check_p"].as_f64().unwrap();
-    assert!(p > 0.0 && p <= 1.0 && c["model_consistent"].is_boolean(), "{c}");
+    assert!(p > 0.0 && p <= 1.0 && c["model_consistent"] == true, "the model's own swab: {c}");
     for who in ["early", "late"] {
         let m = &r[who]["margin_risk"];
         assert_eq!((m["model_consistent"].as_bool(), m["model_check_p"].as_f64()), (c["model_consistent"].as_bool(), Some(p)), "{who}: {m}");

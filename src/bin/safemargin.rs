@@ -259,6 +259,17 @@ enum BagCommand {
         /// Seed of the phantom whose swab the bag replays.
         #[arg(long, default_value_t = 1)]
         case_seed: u64,
+        /// A tool-tip calibration error along the tool axis (mm; the tip reported deeper than
+        /// it touched). Any of these three makes the swab one of the phantom's true surface.
+        #[arg(long, default_value_t = 0.0)]
+        tool_offset_mm: f64,
+        /// The wrist turns the tip's axis from the shaft's by up to this angle (deg, 0–80).
+        #[arg(long, default_value_t = 0.0)]
+        wrist_tilt_deg: f64,
+        /// A smooth deformation between CT and swab: its peak (mm; 40 mm wavelength, crest at
+        /// the tumor).
+        #[arg(long, default_value_t = 0.0)]
+        deformation_mm: f64,
     },
     /// Record kinematics topics from the ROS graph (types PoseStamped, PointStamped, Joy).
     Record {
@@ -531,8 +542,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Bag { command } => {
             init_logging(false);
             match command {
-                BagCommand::Make { out, case_seed } => {
-                    let info = safemargin::ros::demo_bag::write_phantom_bag(&out, case_seed)?;
+                BagCommand::Make { out, case_seed, tool_offset_mm, wrist_tilt_deg, deformation_mm } => {
+                    let reality = safemargin::ros::demo_bag::BagReality { tool_offset_mm, wrist_tilt_deg, deformation_mm };
+                    let info = safemargin::ros::demo_bag::write_phantom_bag_with(&out, case_seed, &reality)?;
                     println!("wrote {} ({} messages: {})", out.display(), info.messages, info.topics.iter().map(|t| format!("{} {} ×{}", t.0, t.1, t.2)).collect::<Vec<_>>().join(", "));
                 }
                 BagCommand::Record { out, duration, topics } => {

@@ -8,7 +8,15 @@ use crate::swab::ToolSample;
 /// `measured_cp` (metres) → a tool sample (mm).
 pub fn tool_sample(p: &PoseStamped) -> ToolSample {
     let q = &p.pose.position;
-    ToolSample { stamp_ns: p.header.stamp.to_ns(), frame_id: p.header.frame_id.clone(), position_mm: Point3::new(q.x * 1000.0, q.y * 1000.0, q.z * 1000.0) }
+    ToolSample { stamp_ns: p.header.stamp.to_ns(), frame_id: p.header.frame_id.clone(), position_mm: Point3::new(q.x * 1000.0, q.y * 1000.0, q.z * 1000.0), orientation: orientation(&p.pose.orientation) }
+}
+
+/// A message's orientation as a unit quaternion: `None` unless finite and of unit length
+/// within 1e-3 (the zero quaternion marks none; a broken one is not guessed at).
+pub fn orientation(o: &crate::ros::msgs::Quaternion) -> Option<crate::math::UnitQuat> {
+    let q = nalgebra::Quaternion::new(o.w, o.x, o.y, o.z);
+    let n = q.norm();
+    (n.is_finite() && (n - 1.0).abs() <= 1e-3).then(|| nalgebra::UnitQuaternion::from_quaternion(q))
 }
 
 /// A pose (metres) as an isometry in mm.

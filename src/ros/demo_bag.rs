@@ -7,7 +7,7 @@ use std::path::Path;
 
 use crate::bag::{qos_yaml, BagInfo, BagWriter, TopicSpec};
 use crate::error::Result;
-use crate::math::Point3;
+use crate::math::{Point3, UnitQuat, Vector3};
 use crate::phantom::{simulate_swab, SwabOptions, TumorPlacement};
 use crate::pipeline::Case;
 use crate::ros::convert::header;
@@ -17,9 +17,9 @@ pub const POSE_TOPIC: &str = "/PSM1/measured_cp";
 pub const PEDAL_TOPIC: &str = "/console/coag";
 pub const FRAME: &str = "PSM1_base";
 
-/// Order points into a path (greedy nearest neighbour from the first point).
-fn path_order(points: &[Point3]) -> Vec<Point3> {
-    let mut left: Vec<Point3> = points.to_vec();
+/// Order points into a path (greedy nearest neighbour from the first point): the indices.
+fn path_order(points: &[Point3]) -> Vec<usize> {
+    let mut left: Vec<usize> = (0..points.len()).collect();
     let mut out = Vec::with_capacity(points.len());
     if left.is_empty() {
         return out;
@@ -27,22 +27,68 @@ fn path_order(points: &[Point3]) -> Vec<Point3> {
     let mut cur = left.swap_remove(0);
     out.push(cur);
     while !left.is_empty() {
-        let (i, _) = left.iter().enumerate().map(|(i, p)| (i, (p - cur).norm_squared())).fold((0, f64::MAX), |a, b| if b.1 < a.1 { b } else { a });
+        let (i, _) = left.iter().enumerate().map(|(i, &k)| (i, (points[k] - points[cur]).norm_squared())).fold((0, f64::MAX), |a, b| if b.1 < a.1 { b } else { a });
         cur = left.swap_remove(i);
         out.push(cur);
     }
     out
 }
 
-fn pose_msg(stamp_ns: i64, p_mm: &Point3) -> PoseStamped {
-    PoseStamped { header: header(FRAME, stamp_ns), pose: Pose { position: Point { x: p_mm.x / 1000.0, y: p_mm.y / 1000.0, z: p_mm.z / 1000.0 }, orientation: Quaternion::default() } }
+fn pose_msg(stamp_ns: i64, p_mm: &Point3, q: &UnitQuat) -> PoseStamped {
+    let c = q.quaternion().coords;
+    PoseStamped { header: header(FRAME, stamp_ns), pose: Pose { position: Point { x: p_mm.x / 1000.0, y: p_mm.y / 1000.0, z: p_mm.z / 1000.0 }, orientation: Quaternion { x: c.x, y: c.y, z: c.z, w: c.w } } }
 }
 
-/// Write the phantom swab bag for `case_seed` into `out` (a new rosbag2 directory).
+/// How a phantom bag's swab departs from the model (all zero: the model's own swab).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct BagReality {
+    /// A tool-tip calibration error along the tool axis (mm; the tip reported deeper).
+    pub tool_offset_mm: f64,
+    /// The wrist turns the tip's axis from the shaft's by up to this angle (deg).
+    pub wrist_tilt_deg: f64,
+    /// A smooth deformation between CT and swab: its peak (mm), 40 mm wavelength, crest at the
+    /// tumor.
+    pub deformation_mm: f64,
+}
+
+/// Write the phantom swab bag for `case_seed` into `out` (a new rosbag2 directory): the
+/// model's own swab.
 pub fn write_phantom_bag(out: &Path, case_seed: u64) -> Result<BagInfo> {
-    let case = Case::phantom(&TumorPlacement::default(), case_seed, crate::config::Config::default().surface.smoothing_iterations)?;
-    let swab = simulate_swab(&case.surface, &SwabOptions::default(), case_seed)?;
-    let path = path_order(&swab.points_robot);
+    write_phantom_bag_with(out, case_seed, &BagReality::default())
+}
+
+/// [`write_phantom_bag`] of a swab that departs from the model by `reality`: a swab of the
+/// phantom's true continuous surface ([`crate::phantom::simulate_swab_with`]) with the tool
+/// offset, wrist tilt and deformation given. Every pose carries the tool's orientation (its z
+/// axis the tool axis, the shaft through a port 150 mm away).
+pub fn write_phantom_bag_with(out: &Path, case_seed: u64, reality: &BagReality) -> Result<BagInfo> {
+    let placement = TumorPlacement::default();
+    let case = Case::phantom(&placement, case_seed, crate::config::Config::default().surface.smoothing_iterations)?;
+    let opts = SwabOptions { wrist_tilt_deg: reality.wrist_tilt_deg, ..SwabOptions::default() };
+    let simulate = |opts: &SwabOptions| -> Result<crate::phantom::SimulatedSwab> {
+        Ok(if *reality == BagReality::default() {
+            simulate_swab(&case.surface, opts, case_seed)?
+        } else {
+        if !(reality.tool_offset_mm.is_finite() && reality.deformation_mm.is_finite() && reality.deformation_mm >= 0.0) {
+            return Err(crate::error::MarginError::Invalid("bag make: the tool offset and the deformation must be finite, the deformation ≥ 0".into()).into());
+        }
+        let shapes = crate::phantom::procedural_kidney(&placement, case_seed)?;
+        let (k, t) = (shapes.kidney_shape.clone(), shapes.tumor_shape.clone());
+        let inside = move |p: &Point3| k.inside(p) || t.inside(p);
+        let deformation = (reality.deformation_mm > 0.0).then(|| crate::phantom::Deformation::seeded(reality.deformation_mm, 40.0, case.tumor_centre(), case_seed));
+        let truth = crate::phantom::TrueSurface { inside: &inside, reality: crate::phantom::SwabReality { tool_offset_mm: reality.tool_offset_mm, deformation, ..Default::default() } };
+            crate::phantom::simulate_swab_with(&case.surface, opts, case_seed, Some(&truth))?
+        })
+    };
+    let swab = simulate(&opts)?;
+    // The path is traced over the tissue, not over the noise: ordered by the noise-free twin
+    // (the same draws with σ = 0). Chaining the noisy points by nearest neighbour would pair
+    // points whose noise moved them alike, a serial correlation no swab has.
+    let clean = simulate(&SwabOptions { noise_sd_mm: 0.0, ..opts })?;
+    let order = path_order(&clean.points_robot);
+    let path: Vec<Point3> = order.iter().map(|&k| swab.points_robot[k]).collect();
+    let turn = |a: &Vector3| UnitQuat::rotation_between(&Vector3::z(), a).unwrap_or_else(|| UnitQuat::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI));
+    let quats: Vec<UnitQuat> = order.iter().map(|&k| turn(&swab.tool_axes_robot[k])).collect();
     let topics = vec![
         TopicSpec { name: POSE_TOPIC.into(), type_name: "geometry_msgs/msg/PoseStamped".into(), schema: definitions::pose_stamped(), qos_yaml: qos_yaml(true, false, 5) },
         TopicSpec { name: PEDAL_TOPIC.into(), type_name: "sensor_msgs/msg/Joy".into(), schema: definitions::joy(), qos_yaml: qos_yaml(true, true, 100) },
@@ -51,8 +97,8 @@ pub fn write_phantom_bag(out: &Path, case_seed: u64) -> Result<BagInfo> {
     let t0: i64 = 1_765_000_000_000_000_000; // a fixed wall-clock-like start, for reproducibility
     let dt = 10_000_000; // 100 Hz
     let mut t = t0;
-    let pose = |w: &mut BagWriter, t: i64, stamp: i64, p: &Point3| -> Result<()> {
-        let data = encode_cdr(&pose_msg(stamp, p)).map_err(|e| crate::error::BagError::Invalid { path: out.to_path_buf(), msg: e })?;
+    let pose = |w: &mut BagWriter, t: i64, stamp: i64, p: &Point3, q: &UnitQuat| -> Result<()> {
+        let data = encode_cdr(&pose_msg(stamp, p, q)).map_err(|e| crate::error::BagError::Invalid { path: out.to_path_buf(), msg: e })?;
         Ok(w.write(POSE_TOPIC, t as u64, t as u64, &data)?)
     };
     let pedal = |w: &mut BagWriter, t: i64, b: i32| -> Result<()> {
@@ -66,17 +112,17 @@ pub fn write_phantom_bag(out: &Path, case_seed: u64) -> Result<BagInfo> {
     let above = first + crate::math::Vector3::new(0.0, 0.0, 30.0);
     for i in 0..100 {
         let p = above + (first - above) * (i as f64 / 100.0);
-        pose(&mut w, t, if i < 5 { 0 } else { t }, &p)?;
+        pose(&mut w, t, if i < 5 { 0 } else { t }, &p, &quats[0])?;
         t += dt;
     }
     pedal(&mut w, t, 1)?;
-    for p in &path {
-        pose(&mut w, t, t, p)?;
+    for (p, q) in path.iter().zip(&quats) {
+        pose(&mut w, t, t, p, q)?;
         t += dt;
     }
     pedal(&mut w, t, 0)?;
     for i in 0..50 {
-        pose(&mut w, t, t, &(path[path.len() - 1] + crate::math::Vector3::new(0.0, 0.0, i as f64)))?;
+        pose(&mut w, t, t, &(path[path.len() - 1] + crate::math::Vector3::new(0.0, 0.0, i as f64)), &quats[quats.len() - 1])?;
         t += dt;
     }
     w.finish()?;
@@ -138,9 +184,9 @@ pub fn write_lab_bag(out: &Path, target_bytes: u64, file_bytes: u64) -> Result<L
                 counts[k] += 1;
                 Ok(w.write(&topics[k].name, t as u64, t as u64, &data)?)
             };
-            let mut local = pose_msg(t, &tip);
+            let mut local = pose_msg(t, &tip, &UnitQuat::identity());
             local.header.frame_id = "PSM1_base".into();
-            let mut ecm = pose_msg(t, &(tip + crate::math::Vector3::new(0.0, 0.0, 100.0)));
+            let mut ecm = pose_msg(t, &(tip + crate::math::Vector3::new(0.0, 0.0, 100.0)), &UnitQuat::identity());
             ecm.header.frame_id = "ECM".into();
             put(&mut w, 0, enc(&ecm)?)?;
             put(&mut w, 1, enc(&local)?)?;

@@ -232,6 +232,8 @@ fn response_message(summary: &str, notes: &[String]) -> String {
 /// the frames and stamp of what it publishes.
 pub struct Job {
     pub swab_robot: Vec<Point3>,
+    /// The tool axis at each point (robot frame), or empty when some sample had no orientation.
+    pub swab_axes: Vec<crate::math::Vector3>,
     pub alpha: f64,
     pub nr: usize,
     pub methods: Methods,
@@ -248,7 +250,7 @@ pub struct Job {
 /// Run one computation (on a worker thread). A cancel through `progress` ends it with
 /// `Err("cancelled")`.
 pub fn compute(base: &PlanBase, job: Job, progress: &JobProgress) -> Result<ComputeOutputs, String> {
-    let Job { swab_robot, alpha, nr, methods, seed, frame, image_frame, stamp_ns, notes: node_notes, console_error_mm } = job;
+    let Job { swab_robot, swab_axes, alpha, nr, methods, seed, frame, image_frame, stamp_ns, notes: node_notes, console_error_mm } = job;
     let (frame, image_frame) = (frame.as_str(), image_frame.as_str());
     let start = Instant::now();
     let mut config = base.config.clone();
@@ -258,7 +260,7 @@ pub fn compute(base: &PlanBase, job: Job, progress: &JobProgress) -> Result<Comp
     config.seed = seed;
     config.validate().map_err(|e| e.to_string())?;
     let swab_copy = swab_robot.clone();
-    let plan = Plan { case: base.case.clone(), swab_robot, swab_axes: Vec::new(), guess: base.guess, config: config.clone(), truth: None };
+    let plan = Plan { case: base.case.clone(), swab_robot, swab_axes, guess: base.guess, config: config.clone(), truth: None };
     let result = plan.run(progress).map_err(|e| e.to_string())?;
     let cancelled = || if progress.is_cancelled() { Err("cancelled".to_string()) } else { Ok(()) };
     cancelled()?;
@@ -513,7 +515,7 @@ impl NodeCore {
         if v == Verdict::Accepted {
             self.last_frame = s.frame_id.clone();
             if let Some(j) = self.journal.as_mut() {
-                if let Err(e) = j.append(s.stamp_ns, &s.frame_id, &s.position_mm) {
+                if let Err(e) = j.append(s.stamp_ns, &s.frame_id, &s.position_mm, s.orientation.as_ref()) {
                     tracing::error!("journal write failed: {e}");
                 }
             }
@@ -581,6 +583,7 @@ impl NodeCore {
             return Err(refuse(format!("too few swab points: {n} (need at least {})", self.params.min_points)));
         }
         let swab_robot = self.recorder.points().to_vec();
+        let swab_axes = self.recorder.tool_axes();
         let frame = if self.params.frame_id.is_empty() { self.recorder.frame().unwrap_or(&self.last_frame).to_string() } else { self.params.frame_id.clone() };
         let image_frame = self.params.image_frame.clone();
         let progress = Arc::new(JobProgress::new(alpha, methods));
@@ -595,7 +598,7 @@ impl NodeCore {
         tracing::info!("computing ({methods:?}) from {n} swab points, Nr {nr}, alpha {alpha}");
         let console_error_mm = self.params.console_mesh_error_mm;
         self.job = Some(std::thread::spawn(move || {
-            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| compute(&base, Job { swab_robot, alpha, nr, methods, seed, frame, image_frame, stamp_ns, notes, console_error_mm }, &progress)))
+            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| compute(&base, Job { swab_robot, swab_axes, alpha, nr, methods, seed, frame, image_frame, stamp_ns, notes, console_error_mm }, &progress)))
                 .unwrap_or_else(|_| Err("internal error during the computation".into()))
         }));
         Ok(())
@@ -797,7 +800,7 @@ mod tests {
             config.registration.ensemble_grid_mm = grid;
             config.registration.ensemble_grid_calibration = calibration;
             let base = PlanBase { case: case.clone(), guess: swab.initial_guess, config };
-            let job = Job { swab_robot: swab.points_robot.clone(), alpha: 0.1, nr: 200, methods: Methods::Variable, seed: 3, frame: "psm1".into(), image_frame: "image".into(), stamp_ns: 1, notes: vec!["from the node".into()], console_error_mm: crate::displayed::CONSOLE_SIMPLIFY_MM };
+            let job = Job { swab_robot: swab.points_robot.clone(), swab_axes: swab.tool_axes_robot.clone(), alpha: 0.1, nr: 200, methods: Methods::Variable, seed: 3, frame: "psm1".into(), image_frame: "image".into(), stamp_ns: 1, notes: vec!["from the node".into()], console_error_mm: crate::displayed::CONSOLE_SIMPLIFY_MM };
             let out = compute(&base, job, &JobProgress::new(0.1, Methods::Variable)).unwrap();
             let m = &out.response.message;
             assert!(out.response.success && m.starts_with("variable margin: risk"), "{m}");
@@ -817,6 +820,48 @@ mod tests {
             assert_eq!((out.response.model_consistent, out.risks[0].model_consistent), (consistent, consistent));
             assert!(out.response.model_check_p > 0.0 && out.response.model_check_p <= 1.0 && out.response.model_check_p == out.risks[0].model_check_p);
         }
+    }
+
+    /// A shipped bag fed through the node's recorder (its default filter, the coag pedal as
+    /// the gate): the points and their tool axes.
+    fn recorded(bag: &str) -> SwabRecorder {
+        let (_, msgs) = crate::bag::read_bag(&Path::new(env!("CARGO_MANIFEST_DIR")).join("bags").join(bag)).unwrap();
+        let mut rec = SwabRecorder::new(NodeParams::default().swab);
+        for m in &msgs {
+            if m.topic == crate::ros::demo_bag::PEDAL_TOPIC {
+                rec.set_recording(decode_cdr::<Joy>(&m.data).unwrap().buttons[0] == 1);
+            } else if m.topic == crate::ros::demo_bag::POSE_TOPIC {
+                rec.offer(&convert::tool_sample(&decode_cdr::<PoseStamped>(&m.data).unwrap()));
+            }
+        }
+        rec
+    }
+
+    /// The shipped bags hold what bags/README.md says: every pose with the tool's orientation;
+    /// the model's own swab is consistent; the deformed kidney's swab is flagged, in the
+    /// node's reply and risk message; the swab with a 1 mm tool-tip offset and the wrist
+    /// articulated gives that offset back, within its stated uncertainty, when it is
+    /// estimated (`registration.icp.tool_offset_prior_mm`), through the node's recorder.
+    #[test]
+    fn the_shipped_bags_say_what_they_hold() {
+        let case = Case::phantom(&TumorPlacement::default(), 1, Config::default().surface.smoothing_iterations).unwrap();
+        let guess = simulate_swab(&case.surface, &SwabOptions::default(), 1).unwrap().initial_guess;
+        let job = |rec: &SwabRecorder| Job { swab_robot: rec.points().to_vec(), swab_axes: rec.tool_axes(), alpha: 0.1, nr: 200, methods: Methods::Variable, seed: 3, frame: "psm1".into(), image_frame: "image".into(), stamp_ns: 1, notes: Vec::new(), console_error_mm: crate::displayed::CONSOLE_SIMPLIFY_MM };
+        let base = PlanBase { case: case.clone(), guess, config: Config::default() };
+        for (bag, consistent) in [("phantom_swab", true), ("phantom_swab_deformed", false)] {
+            let rec = recorded(bag);
+            assert!(rec.points().len() > 500 && rec.tool_axes().len() == rec.points().len(), "{bag}: {} points, {} axes", rec.points().len(), rec.tool_axes().len());
+            let out = compute(&base, job(&rec), &JobProgress::new(0.1, Methods::Variable)).unwrap();
+            assert_eq!((out.response.model_consistent, out.risks[0].model_consistent), (consistent, consistent), "{bag}: {}", out.response.message);
+            assert_eq!(out.response.message.contains(crate::registration::check::NOT_A_GUARANTEE), !consistent, "{bag}: {}", out.response.message);
+        }
+        let rec = recorded("phantom_swab_tool_offset");
+        let mut config = Config::default();
+        config.registration.icp.tool_offset_prior_mm = Some(1.0);
+        let plan = Plan { case, swab_robot: rec.points().to_vec(), swab_axes: rec.tool_axes(), guess, config, truth: None };
+        let (target, _) = plan.target().unwrap();
+        let fit = plan.register(target.as_ref()).unwrap().fit;
+        assert!((fit.tool_offset_mm - 1.0).abs() < 3.0 * fit.tool_offset_sd_mm && fit.tool_offset_sd_mm < 0.5, "ℓ̂ {} ± {} for a 1 mm offset", fit.tool_offset_mm, fit.tool_offset_sd_mm);
     }
 
     fn pose(x_mm: f64, stamp_ns: i64) -> PoseStamped {
