@@ -37,12 +37,6 @@ impl RunSummary {
             let _ = writeln!(s, "distinct fits: {} among {} starts; besides the best: {}", r.minima.len(), r.starts_tried, others.join("; "));
         }
         let _ = writeln!(s, "swab noise σ: {}", noise_line(&r.noise));
-        if let Some(o) = &r.surface_offset {
-            let _ = writeln!(s, "{}", o.summary());
-        }
-        if let Some(o) = &r.tool_offset {
-            let _ = writeln!(s, "{}", o.summary());
-        }
         if let Some(c) = &r.model_check {
             let _ = writeln!(s, "{}", c.summary());
         }

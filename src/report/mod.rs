@@ -233,6 +233,13 @@ pub fn notes(reg: &RegistrationSummary, config: &Config) -> Vec<String> {
             format!("the tool axis turned through {s:.1}° during the swab")
         });
     }
+    // The estimated offsets, always (what the margin rests on), first the tool's.
+    if let Some(o) = &reg.tool_offset {
+        n.push(o.summary());
+    }
+    if let Some(o) = &reg.surface_offset {
+        n.push(o.summary());
+    }
     if let Some(c) = reg.model_check.as_ref().filter(|c| !c.consistent) {
         n.insert(0, format!("{}. {}", crate::registration::check::NOT_A_GUARANTEE, c.summary()));
     }
@@ -553,6 +560,17 @@ mod tests {
         reg.tool_axis_spread_deg = Some(25.0);
         let n = notes(&reg, &config).join("\n");
         assert!(n.contains("turned through 25.0°") && !n.contains("cannot be told"), "{n}");
+        // The tool-tip offset: estimated, not constrained, or without orientations, each said.
+        for (o, says) in [
+            (crate::pipeline::ToolOffset { estimate_mm: 0.93, sd_mm: 0.21, prior_sd_mm: 1.0, constrained: true, orientations: true }, "+0.93 ± 0.21 mm"),
+            (crate::pipeline::ToolOffset { estimate_mm: 0.1, sd_mm: 0.8, prior_sd_mm: 1.0, constrained: false, orientations: true }, "the prior stands"),
+            (crate::pipeline::ToolOffset { estimate_mm: 0.0, sd_mm: 1.0, prior_sd_mm: 1.0, constrained: false, orientations: false }, "no tool orientations"),
+        ] {
+            reg.tool_offset = Some(o);
+            let n = notes(&reg, &config).join("\n");
+            assert!(n.contains(says), "{says}: {n}");
+        }
+        reg.tool_offset = None;
         reg.model_check = Some(crate::registration::check::ModelCheck {
             consistent: false,
             p_value: 0.01,
