@@ -17,7 +17,7 @@ fn main() -> anyhow::Result<()> {
     let config = Config::default();
     let case = Case::phantom(&TumorPlacement::default(), 1, config.surface.smoothing_iterations)?;
     let swab = simulate_swab(&case.surface, &SwabOptions::default(), 1)?;
-    let plan = Plan { case, swab_robot: swab.points_robot, guess: swab.initial_guess, config, truth: None };
+    let plan = Plan { case, swab_robot: swab.points_robot, swab_axes: swab.tool_axes_robot, guess: swab.initial_guess, config, truth: None };
     let (target, _) = plan.target()?;
     let (mut g, mut r, mut r0) = (0.0, 0.0, 0.0);
     for _ in 0..n {

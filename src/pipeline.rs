@@ -517,7 +517,11 @@ impl Plan {
         let e = &self.config.ensemble;
         let rot = crate::math::Vector3::from(e.perturb_rotation_deg).norm().to_radians();
         let tr = crate::math::Vector3::from(e.perturb_translation_mm).norm();
-        let extra = e.error_sources.tool_offset_sd_mm * 3f64.sqrt() + e.error_sources.segmentation_offset_sd_mm;
+        let icp = &self.config.registration.icp;
+        // The offsets a member draws (error sources) or re-estimates (priors; without
+        // orientations the tool prior is drawn as an error source), each at most their σ.
+        let tool = e.error_sources.tool_offset_sd_mm.max(icp.tool_offset_prior_mm.unwrap_or(0.0));
+        let extra = tool * 3f64.sqrt() + e.error_sources.segmentation_offset_sd_mm + icp.surface_offset_prior_mm.unwrap_or(0.0);
         rot * r + tr + 4.0 * (noise_sd_mm + extra) + 3.0
     }
 

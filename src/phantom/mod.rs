@@ -480,7 +480,7 @@ pub fn simulate_swab_with(organ: &TriMesh, opts: &SwabOptions, seed: u64, truth:
     // The wrist's tilt of each point, from a stream of its own (the other draws are the same
     // with or without it): cos θ uniform in [cos tilt, 1], azimuth uniform.
     let tilts: Vec<(f64, f64)> = {
-        let mut wr = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x7772_6973_74);
+        let mut wr = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x0077_7269_7374);
         let c0 = opts.wrist_tilt_deg.to_radians().cos();
         (0..opts.n_points).map(|_| if opts.wrist_tilt_deg > 0.0 { ((1.0 - (1.0 - c0) * wr.random::<f64>()).clamp(-1.0, 1.0).acos(), 2.0 * std::f64::consts::PI * wr.random::<f64>()) } else { (0.0, 0.0) }).collect()
     };

@@ -107,8 +107,11 @@ pub fn member_start(i: usize, swab_image: &[Point3], center: &Point3, opts: &Ens
     member_draw(i, swab_image, center, opts, seed).map(|(pts, p, params, _)| (pts, p, params))
 }
 
+/// A member's start: its points, P_i, P_i's parameters, and the swab point each was drawn from.
+type MemberDraw = (Vec<Point3>, Iso3, [f64; 6], Vec<usize>);
+
 /// [`member_start`] and the swab point each of its points was drawn from.
-fn member_draw(i: usize, swab_image: &[Point3], center: &Point3, opts: &EnsembleOptions, seed: u64) -> Result<(Vec<Point3>, Iso3, [f64; 6], Vec<usize>), RegistrationError> {
+fn member_draw(i: usize, swab_image: &[Point3], center: &Point3, opts: &EnsembleOptions, seed: u64) -> Result<MemberDraw, RegistrationError> {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(mix_seed(seed, i as u64));
     let noise = Normal::new(0.0, opts.noise_sd_mm.max(0.0)).map_err(|_| RegistrationError::Diverged)?;
     let n = swab_image.len();
