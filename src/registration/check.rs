@@ -403,8 +403,8 @@ mod tests {
     /// port (the model's noise, of another shape): with the orientations the simulations draw
     /// the shape the residuals imply, at their own closest points, and 60 such swabs checked
     /// at level 0.05 are flagged at most 8 times (the binomial's 99.5 % upper end at 5 %);
-    /// before both (isotropic draws at fixed positions) this case was flagged 35 % of the
-    /// time in `validate`. The estimated shape is near the truth (1 mm across, 3 mm along).
+    /// with the shape but at fixed positions this case was flagged 35 % of the time in
+    /// `validate` (14 of 40 surgeries). The estimated shape is near the truth (1 mm across, 3 mm along).
     #[test]
     fn a_tool_noisier_along_its_axis_is_not_flagged_with_its_orientations() {
         let s = surface();
