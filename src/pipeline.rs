@@ -368,14 +368,6 @@ impl ToolOffset {
     }
 }
 
-/// The largest angle (deg) of any tool axis from their mean (`None` for no axes): a tool-tip
-/// offset along the axis can be told from a translation only when the axis turns.
-pub fn axis_spread_deg(axes: &[Vector3]) -> Option<f64> {
-    let mean = axes.iter().fold(Vector3::zeros(), |a, v| a + v);
-    let m = mean.try_normalize(1e-12)?;
-    Some(axes.iter().map(|a| a.dot(&m).clamp(-1.0, 1.0).acos().to_degrees()).fold(0.0, f64::max))
-}
-
 /// An ensemble with how it was made.
 pub struct EnsembleRun {
     pub ensemble: Ensemble,
@@ -690,7 +682,7 @@ impl Plan {
                     orientations: self.has_axes(),
                 }
             }),
-            tool_axis_spread_deg: if self.has_axes() { axis_spread_deg(&self.swab_axes) } else { None },
+            tool_axis_spread_deg: if self.has_axes() { crate::registration::io::axis_spread_deg(&self.swab_axes) } else { None },
         };
         Ok(PlanResult { nominal, ensemble: ens, registration, roi, model, margins, timings })
     }

@@ -37,7 +37,7 @@ impl Swab {
     /// axis can be told from a translation only when this is large.
     pub fn tool_axis_spread_deg(&self) -> Option<f64> {
         self.orientations.as_ref()?;
-        crate::pipeline::axis_spread_deg(&self.tool_axes())
+        axis_spread_deg(&self.tool_axes())
     }
 
     /// The tool axis at each point (the orientations' z axes; empty without orientations).
@@ -51,6 +51,14 @@ impl Swab {
         let orientations = (axes.len() == points.len() && !axes.is_empty()).then(|| axes.iter().map(|a| UnitQuat::rotation_between(&Vector3::z(), a).unwrap_or_else(|| UnitQuat::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI))).collect());
         Swab { points, orientations }
     }
+}
+
+/// The largest angle (deg) of any tool axis from their mean (`None` for no axes): a tool-tip
+/// offset along the axis can be told from a translation only when the axis turns.
+pub fn axis_spread_deg(axes: &[Vector3]) -> Option<f64> {
+    let mean = axes.iter().fold(Vector3::zeros(), |a, v| a + v);
+    let m = mean.try_normalize(1e-12)?;
+    Some(axes.iter().map(|a| a.dot(&m).clamp(-1.0, 1.0).acos().to_degrees()).fold(0.0, f64::max))
 }
 
 pub fn read_swab_csv(path: &Path) -> Result<Vec<Point3>, InputError> {

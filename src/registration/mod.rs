@@ -410,7 +410,7 @@ mod tests {
         let swab = simulate_swab(s, &opts, 21).unwrap();
         let truth = swab.robot_from_image;
         let target = MeshTarget::new(s).unwrap();
-        let spread = crate::pipeline::axis_spread_deg(&swab.tool_axes_robot).unwrap();
+        let spread = io::axis_spread_deg(&swab.tool_axes_robot).unwrap();
         assert!(spread > 8.0, "the port's axes turn by {spread}°");
         let c = centroid(&swab.points_robot.iter().map(|p| truth.inverse() * p).collect::<Vec<_>>());
         let err = |t: &Iso3| (t * truth * c - c).norm();
