@@ -48,9 +48,14 @@ impl Swab {
     /// A swab whose orientations are the shortest rotations taking z onto `axes` (the roll
     /// about the axis is not known and does not matter).
     pub fn with_axes(points: Vec<Point3>, axes: &[Vector3]) -> Self {
-        let orientations = (axes.len() == points.len() && !axes.is_empty()).then(|| axes.iter().map(|a| UnitQuat::rotation_between(&Vector3::z(), a).unwrap_or_else(|| UnitQuat::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI))).collect());
+        let orientations = (axes.len() == points.len() && !axes.is_empty()).then(|| axes.iter().map(orientation_of_axis).collect());
         Swab { points, orientations }
     }
+}
+
+/// The shortest rotation taking z onto the tool axis `a` (half a turn about x for −z).
+pub fn orientation_of_axis(a: &Vector3) -> UnitQuat {
+    UnitQuat::rotation_between(&Vector3::z(), a).unwrap_or_else(|| UnitQuat::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI))
 }
 
 /// The largest angle (deg) of any tool axis from their mean (`None` for no axes): a tool-tip

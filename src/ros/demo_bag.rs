@@ -7,7 +7,7 @@ use std::path::Path;
 
 use crate::bag::{qos_yaml, BagInfo, BagWriter, TopicSpec};
 use crate::error::Result;
-use crate::math::{Point3, UnitQuat, Vector3};
+use crate::math::{Point3, UnitQuat};
 use crate::phantom::{simulate_swab, SwabOptions, TumorPlacement};
 use crate::pipeline::Case;
 use crate::ros::convert::header;
@@ -87,8 +87,7 @@ pub fn write_phantom_bag_with(out: &Path, case_seed: u64, reality: &BagReality) 
     let clean = simulate(&SwabOptions { noise_sd_mm: 0.0, ..opts })?;
     let order = path_order(&clean.points_robot);
     let path: Vec<Point3> = order.iter().map(|&k| swab.points_robot[k]).collect();
-    let turn = |a: &Vector3| UnitQuat::rotation_between(&Vector3::z(), a).unwrap_or_else(|| UnitQuat::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI));
-    let quats: Vec<UnitQuat> = order.iter().map(|&k| turn(&swab.tool_axes_robot[k])).collect();
+    let quats: Vec<UnitQuat> = order.iter().map(|&k| crate::registration::io::orientation_of_axis(&swab.tool_axes_robot[k])).collect();
     let topics = vec![
         TopicSpec { name: POSE_TOPIC.into(), type_name: "geometry_msgs/msg/PoseStamped".into(), schema: definitions::pose_stamped(), qos_yaml: qos_yaml(true, false, 5) },
         TopicSpec { name: PEDAL_TOPIC.into(), type_name: "sensor_msgs/msg/Joy".into(), schema: definitions::joy(), qos_yaml: qos_yaml(true, true, 100) },
