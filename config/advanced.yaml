@@ -55,6 +55,8 @@ ensemble:
   error_sources:               # errors the swab cannot show, drawn afresh for every member
     tool_offset_sd_mm: 0.0     # constant tool-tip offset (calibration or kinematic error), per axis
     segmentation_offset_sd_mm: 0.0  # the segmented surface offset along its normals
+    deformation_sd_mm: 0.0     # smooth tissue displacement around the tumor, per axis (0: off)
+    deformation_length_mm: 20.0  # its correlation length (squared-exponential kernel)
 margin:
   alpha: 0.01                  # risk tolerance, (0, 1)
   f_max: 0.8                   # largest fraction moved per iteration, (0, 1]

@@ -1,7 +1,8 @@
 //! Times the margin growth alone, repeatedly, on the built-in phantom (case seed 1) with a
 //! saved ensemble: `cargo run --release --example grow_bench -- ENSEMBLE.csv [REPEATS]`.
 //! Prints the fastest of the repeats per method (the growth is deterministic: every repeat
-//! grows the same margin).
+//! grows the same margin). `GROW_BENCH_DEFORMATION=SD,LENGTH` (mm) adds a deformation field
+//! per member (`ensemble.error_sources.deformation_sd_mm`, `deformation_length_mm`).
 
 use safemargin::config::Config;
 use safemargin::margin::grow::{grow, Method};
@@ -18,7 +19,12 @@ fn main() -> anyhow::Result<()> {
     let case = Case::phantom(&TumorPlacement::default(), 1, config.surface.smoothing_iterations)?;
     let roi = Roi::new(&case.tumor, Some(&case.kidney), config.grid.spacing_mm, config.grid.roi_padding_mm)?;
     let ens = Ensemble::read_csv(std::path::Path::new(csv))?;
-    let model = risk_model(&ens, false, config.grid.spacing_mm, config.margin.quantisation_variance);
+    let mut model = risk_model(&ens, false, config.grid.spacing_mm, config.margin.quantisation_variance);
+    if let Ok(spec) = std::env::var("GROW_BENCH_DEFORMATION") {
+        let v: Vec<f64> = spec.split(',').map(|s| s.trim().parse()).collect::<Result<_, _>>()?;
+        let [sd_mm, length_mm] = v[..] else { anyhow::bail!("GROW_BENCH_DEFORMATION=SD,LENGTH") };
+        model = model.with_deformation(&safemargin::margin::deform::Deformation { sd_mm, length_mm }, config.seed);
+    }
     let opts = config.margin.grow_options();
     for method in [Method::Variable, Method::Uniform] {
         let mut best = f64::INFINITY;

@@ -176,7 +176,7 @@ impl std::fmt::Display for NoiseSd {
 
 /// Error sources beyond the measurement noise that the swab cannot show, drawn afresh for
 /// every ensemble member (the paper's remedy: put them in the model). Zero by default.
-#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ErrorSources {
     /// σ (mm, per axis) of a constant tool-tip offset added to all points of a member
@@ -185,6 +185,26 @@ pub struct ErrorSources {
     /// σ (mm) of an offset of the segmented surface along its normals (segmented too large or
     /// too small), one per member.
     pub segmentation_offset_sd_mm: f64,
+    /// σ (mm, per axis) of a smooth random displacement of the tissue around the tumor that
+    /// a rigid registration cannot follow (deformation between CT and surgery), one field per
+    /// member ([`crate::margin::deform`]). 0: off.
+    pub deformation_sd_mm: f64,
+    /// The deformation's correlation length ℓ (mm; squared-exponential kernel: points ℓ apart
+    /// move with correlation e^−½).
+    pub deformation_length_mm: f64,
+}
+
+impl Default for ErrorSources {
+    fn default() -> Self {
+        Self { tool_offset_sd_mm: 0.0, segmentation_offset_sd_mm: 0.0, deformation_sd_mm: 0.0, deformation_length_mm: 20.0 }
+    }
+}
+
+impl ErrorSources {
+    /// The deformation prior, when it is on.
+    pub fn deformation(&self) -> Option<crate::margin::deform::Deformation> {
+        (self.deformation_sd_mm > 0.0).then_some(crate::margin::deform::Deformation { sd_mm: self.deformation_sd_mm, length_mm: self.deformation_length_mm })
+    }
 }
 
 /// The registration ensemble (II-B), as configured.
@@ -493,10 +513,18 @@ impl Config {
             }
             _ => {}
         }
-        for (name, v) in [("ensemble.error_sources.tool_offset_sd_mm", e.error_sources.tool_offset_sd_mm), ("ensemble.error_sources.segmentation_offset_sd_mm", e.error_sources.segmentation_offset_sd_mm)] {
+        let es = &e.error_sources;
+        for (name, v) in [
+            ("ensemble.error_sources.tool_offset_sd_mm", es.tool_offset_sd_mm),
+            ("ensemble.error_sources.segmentation_offset_sd_mm", es.segmentation_offset_sd_mm),
+            ("ensemble.error_sources.deformation_sd_mm", es.deformation_sd_mm),
+        ] {
             if !(0.0..=10.0).contains(&v) {
                 return Err(ConfigError::field(name, v, "must be in [0, 10] mm"));
             }
+        }
+        if !(es.deformation_length_mm >= 2.0 && es.deformation_length_mm <= 500.0) {
+            return Err(ConfigError::field("ensemble.error_sources.deformation_length_mm", es.deformation_length_mm, "must be in [2, 500] mm"));
         }
         for a in 0..3 {
             if !(e.perturb_rotation_deg[a] >= 0.0 && e.perturb_rotation_deg[a] <= 45.0) {
@@ -657,6 +685,18 @@ mod tests {
         let mut c = Config::default();
         c.ensemble.n_registrations = 0;
         assert!(c.validate().unwrap_err().to_string().contains("ensemble.n_registrations"));
+        for (sd, length, key) in [(-0.5, 20.0, "deformation_sd_mm"), (f64::NAN, 20.0, "deformation_sd_mm"), (1.0, 0.5, "deformation_length_mm"), (1.0, f64::INFINITY, "deformation_length_mm")] {
+            let mut c = Config::default();
+            (c.ensemble.error_sources.deformation_sd_mm, c.ensemble.error_sources.deformation_length_mm) = (sd, length);
+            let e = c.validate().unwrap_err().to_string();
+            assert!(e.contains(&format!("ensemble.error_sources.{key}")), "{e}");
+        }
+        // Off by default; on, it is the prior as given.
+        assert_eq!(Config::default().ensemble.error_sources.deformation(), None);
+        let mut c = Config::default();
+        c.ensemble.error_sources.deformation_sd_mm = 1.2;
+        c.validate().unwrap();
+        assert_eq!(c.ensemble.error_sources.deformation(), Some(crate::margin::deform::Deformation { sd_mm: 1.2, length_mm: 20.0 }));
     }
 }
 

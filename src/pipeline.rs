@@ -428,6 +428,22 @@ pub fn risk_model(ens: &Ensemble, exclude_wrong_fits: bool, spacing_mm: f64, qua
     RiskModel::new(affines, if quantisation_variance { spacing_mm.powi(2) / 12.0 } else { VARIANCE_FLOOR_MM2 })
 }
 
+/// Salt of the deformation fields' seed (a stream of its own: the registrations' draws do not
+/// change when the deformation is switched on).
+const DEFORMATION_SEED: u64 = 0x6465_666f_726d_6564;
+
+/// The risk model of `ens` as `config` asks: its members (wrong fits excluded or not), the
+/// voxel quantisation variance, and, when `ensemble.error_sources.deformation_sd_mm` is set,
+/// a deformation field per member drawn from `config.seed`.
+pub fn risk_model_of(ens: &Ensemble, config: &Config) -> RiskModel {
+    let m = &config.margin;
+    let model = risk_model(ens, m.exclude_wrong_fits, config.grid.spacing_mm, m.quantisation_variance);
+    match config.ensemble.error_sources.deformation() {
+        Some(prior) => model.with_deformation(&prior, config.seed ^ DEFORMATION_SEED),
+        None => model,
+    }
+}
+
 /// A margin that reached the edge of the region of interest because the ensemble's error at
 /// the tumor is many millimetres is a registration problem, not a padding problem: say so,
 /// with the error (the margin needs several standard deviations beyond the tumor; when three
@@ -610,8 +626,7 @@ impl Plan {
         let t = Instant::now();
         let grid = &self.config.grid;
         let roi = self.case.roi(grid)?;
-        let exclude = self.config.margin.exclude_wrong_fits;
-        let model = risk_model(&ens, exclude, grid.spacing_mm, self.config.margin.quantisation_variance);
+        let model = risk_model_of(&ens, &self.config);
         timings.distance_fields_s = t.elapsed().as_secs_f64();
         check_cancelled(progress)?;
 
@@ -654,7 +669,7 @@ impl Plan {
             members: ens.len(),
             members_converged: ens.members.iter().filter(|m| m.converged).count(),
             wrong_fits: ens.wrong_fits(),
-            wrong_fits_excluded: exclude,
+            wrong_fits_excluded: self.config.margin.exclude_wrong_fits,
             member_rmse_median_mm: rmses.get(rmses.len() / 2).copied().unwrap_or(f64::NAN),
             r2_error_on_perturbation: ens.r2_on_perturbation(&c),
             error_rms_at_tumor_mm: err_rms,

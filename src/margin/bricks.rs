@@ -27,8 +27,9 @@ use rayon::prelude::*;
 use std::sync::atomic::{AtomicU8, Ordering};
 use std::sync::OnceLock;
 
+use crate::margin::deform::Field;
 use crate::margin::risk::{apply, Criterion, TumorLookup};
-use crate::math::{Point3, Vector3};
+use crate::math::{Matrix3, Point3, Vector3};
 
 /// Edge of a brick, mm (rounded to whole voxels, at least 2).
 pub const BRICK_MM: f64 = 3.2;
@@ -294,6 +295,9 @@ pub struct HitTest<'a> {
     /// Consult the bricks' shift tables (always on outside tests; a test turns it off to
     /// compare with the voxel-by-voxel search).
     pub use_shift_tables: bool,
+    /// The members' deformation fields (empty: rigid members). Member i's true position of
+    /// the displayed x is A_i x + u_i(x) ([`crate::margin::deform`]).
+    fields: &'a [Field],
 }
 
 /// Slack (voxel units) that makes every floating-point tie count as touching.
@@ -329,8 +333,7 @@ impl MemberView {
             g[4 * r + 3] = (a[4 * r + 3] - o[r]) * inv + 0.5;
         }
         let mut half = [0.0; 3];
-        let mut axes = [([0.0; 3], 0.0); 12];
-        let mut n_axes = 0;
+        let (mut axes, mut n_axes) = ([([0.0; 3], 0.0); 12], 0);
         if criterion == Criterion::Surface {
             // In index units the moved cube's edges are the columns of L.
             let col = |j: usize| Vector3::new(a[j], a[4 + j], a[8 + j]);
@@ -338,19 +341,30 @@ impl MemberView {
             for (r, h) in half.iter_mut().enumerate() {
                 *h = 0.5 * (a[4 * r].abs() + a[4 * r + 1].abs() + a[4 * r + 2].abs()) + TOUCH;
             }
-            let world = [Vector3::x(), Vector3::y(), Vector3::z()];
-            let faces = [cols[1].cross(&cols[2]), cols[2].cross(&cols[0]), cols[0].cross(&cols[1])];
-            let edges = world.iter().flat_map(|e| cols.iter().map(move |c| e.cross(c)));
-            for n in faces.into_iter().chain(edges) {
-                let Some(n) = n.try_normalize(1e-12) else { continue };
-                let r = 0.5 * cols.iter().map(|c| n.dot(c).abs()).sum::<f64>() + 0.5 * (n.x.abs() + n.y.abs() + n.z.abs()) + TOUCH;
-                axes[n_axes] = ([n.x, n.y, n.z], r);
-                n_axes += 1;
-            }
+            (axes, n_axes) = sat_axes(&cols, 0.0);
         }
         let local = half.iter().all(|&h| h < 1.0);
         MemberView { g, half, axes, n_axes, local }
     }
+}
+
+/// The 12 separating axes besides the grid's three of a parallelepiped with edge vectors
+/// `cols` (index units) against a grid voxel: its face normals and the 9 edge cross products
+/// (unit length; degenerate ones dropped, the count returned), each with the sum of both
+/// projected radii + TOUCH + `dilation` (a ball of that radius added to the parallelepiped).
+fn sat_axes(cols: &[Vector3; 3], dilation: f64) -> ([([f64; 3], f64); 12], usize) {
+    let mut axes = [([0.0; 3], 0.0); 12];
+    let mut n_axes = 0;
+    let world = [Vector3::x(), Vector3::y(), Vector3::z()];
+    let faces = [cols[1].cross(&cols[2]), cols[2].cross(&cols[0]), cols[0].cross(&cols[1])];
+    let edges = world.iter().flat_map(|e| cols.iter().map(move |c| e.cross(c)));
+    for n in faces.into_iter().chain(edges) {
+        let Some(n) = n.try_normalize(1e-12) else { continue };
+        let r = 0.5 * cols.iter().map(|c| n.dot(c).abs()).sum::<f64>() + 0.5 * (n.x.abs() + n.y.abs() + n.z.abs()) + TOUCH + dilation;
+        axes[n_axes] = ([n.x, n.y, n.z], r);
+        n_axes += 1;
+    }
+    (axes, n_axes)
 }
 
 /// ⌊y⌋ without a libm call (baseline x86-64 has no rounding instruction).
@@ -375,7 +389,55 @@ impl<'a> HitTest<'a> {
         };
         let lin = linear_deviation_norms(affines);
         let views = affines.par_iter().map(|a| MemberView::new(a, criterion, tumor)).collect();
-        Self { criterion, affines, lin, views, bits, dilated, offset_radius, slack: slack + 1e-9, tumor, use_shift_tables: true }
+        Self { criterion, affines, lin, views, bits, dilated, offset_radius, slack: slack + 1e-9, tumor, use_shift_tables: true, fields: &[] }
+    }
+
+    /// The same test for members that also carry a deformation field each (`fields[i]` for
+    /// member i; an empty slice keeps them rigid).
+    pub fn with_fields(mut self, fields: &'a [Field]) -> Self {
+        self.fields = if fields.len() == self.affines.len() { fields } else { &[] };
+        self
+    }
+
+    /// Whether the members carry deformation fields.
+    pub fn deformed(&self) -> bool {
+        !self.fields.is_empty()
+    }
+
+    /// For every member, an upper bound on its displacement over the ball (centre, radius):
+    /// [`displacement_bounds`] plus the field's bound sup |u|.
+    pub fn displacement_bounds(&self, centre: &Point3, radius: f64) -> Vec<f64> {
+        let mut b = displacement_bounds(self.affines, &self.lin, centre, radius);
+        for (b, f) in b.iter_mut().zip(self.fields) {
+            *b += f.sup_mm;
+        }
+        b
+    }
+}
+
+/// What a deformed member adds, over a brick of radius r around c, to the bounds of its
+/// affine part: its displacement at c, u(c), and how far the rest of the brick departs from
+/// the member's affine part moved by u(c): |u(x) − u(c)| ≤ ‖∇u(c)‖ |x − c| + ½ K |x − c|².
+#[derive(Clone, Copy)]
+struct BrickField {
+    u: Vector3,
+    /// ∇u(c).
+    jacobian: Matrix3,
+    /// ‖∇u(c)‖ (Frobenius, ≥ the spectral norm).
+    jac: f64,
+    /// K, the field's second-derivative bound.
+    curv: f64,
+}
+
+impl BrickField {
+    fn at(f: &Field, c: &Point3) -> Self {
+        let (u, j) = f.with_jacobian(c);
+        Self { u, jacobian: j, jac: j.norm() * (1.0 + 1e-12), curv: f.curvature_bound }
+    }
+
+    /// Bound on |u(x) − u(c)| for |x − c| ≤ r.
+    fn spread(&self, r: f64) -> f64 {
+        self.jac * r + 0.5 * self.curv * r * r + 2.0 * crate::margin::deform::FIELD_ROUNDING_MM
     }
 }
 
@@ -484,6 +546,68 @@ impl HitTest<'_> {
         false
     }
 
+    /// [`HitTest::lands_inside`] for member `member` with its deformation field `field`: the
+    /// voxel's moved centre is A x + u(x), its moved cube lies in the parallelepiped of
+    /// M = L + ∇u(x) around it dilated by δ = ½ K ρ² (see [`crate::margin::deform`]), and the
+    /// test is the separating-axis test of that dilated parallelepiped (every radius + δ/h):
+    /// never a miss where the true image of the cube meets the tumor.
+    fn lands_inside_deformed(&self, member: usize, field: &Field, x: &Point3) -> bool {
+        let t = self.tumor;
+        let a = &self.affines[member];
+        let (u, jac) = field.with_jacobian(x);
+        let y = apply(a, x) + u;
+        let inv = 1.0 / t.spacing_mm;
+        let f = [(y.x - t.origin.x) * inv + 0.5, (y.y - t.origin.y) * inv + 0.5, (y.z - t.origin.z) * inv + 0.5];
+        let dims = t.dims;
+        let inside = |i: i64, j: i64, k: i64| i >= 0 && j >= 0 && k >= 0 && (i as usize) < dims[0] && (j as usize) < dims[1] && (k as usize) < dims[2];
+        let lin = |i: i64, j: i64, k: i64| i as usize + dims[0] * (j as usize + dims[1] * k as usize);
+        if self.criterion == Criterion::Centre {
+            if !(0..3).all(|a| f[a] >= 0.0 && f[a] < dims[a] as f64) {
+                return false;
+            }
+            let n = [ifloor(f[0]), ifloor(f[1]), ifloor(f[2])];
+            return inside(n[0], n[1], n[2]) && Self::bit(&self.bits, lin(n[0], n[1], n[2]));
+        }
+        let m = Matrix3::new(a[0], a[1], a[2], a[4], a[5], a[6], a[8], a[9], a[10]) + jac;
+        let rho = self.offset_radius;
+        let dilation = (0.5 * field.curvature_bound * rho * rho + crate::margin::deform::FIELD_ROUNDING_MM) * inv;
+        let half = [0, 1, 2].map(|r| 0.5 * (m[(r, 0)].abs() + m[(r, 1)].abs() + m[(r, 2)].abs()) + TOUCH + dilation);
+        if !(0..3).all(|a| f[a] > -1.0 - half[a] && f[a] < dims[a] as f64 + 1.0 + half[a]) {
+            return false;
+        }
+        let local = half.iter().all(|&h| h < 1.0);
+        let n = [ifloor(f[0]), ifloor(f[1]), ifloor(f[2])];
+        if inside(n[0], n[1], n[2]) {
+            let v = lin(n[0], n[1], n[2]);
+            if Self::bit(&self.bits, v) {
+                return true;
+            }
+            if local && !Self::bit(&self.dilated, v) {
+                return false;
+            }
+        } else if local && (0..3).any(|a| n[a] < -1 || n[a] > dims[a] as i64) {
+            return false;
+        }
+        let lo = [0, 1, 2].map(|a| -ifloor(1.0 + half[a] - f[a]));
+        let hi = [0, 1, 2].map(|a| ifloor(f[a] + half[a]));
+        let mut axes = None;
+        for k in lo[2]..=hi[2] {
+            for j in lo[1]..=hi[1] {
+                for i in lo[0]..=hi[0] {
+                    if !inside(i, j, k) || !Self::bit(&self.bits, lin(i, j, k)) {
+                        continue;
+                    }
+                    let (ax, n_ax) = axes.get_or_insert_with(|| sat_axes(&[m.column(0).into(), m.column(1).into(), m.column(2).into()], dilation));
+                    let d = [f[0] - 0.5 - i as f64, f[1] - 0.5 - j as f64, f[2] - 0.5 - k as f64];
+                    if ax[..*n_ax].iter().all(|(ax, r)| dot3(ax, &d).abs() <= *r) {
+                        return true;
+                    }
+                }
+            }
+        }
+        false
+    }
+
     /// Can a voxel of brick `b`, which member `m` (with ‖L − I‖₂ = `lin`) displaces by `v` at
     /// the brick's centre, land inside the tumor? `false` is a proof; `true` means the brick
     /// must be searched. For a voxel x of the brick, g(x) = ijk(x) + ½ + w with
@@ -491,17 +615,30 @@ impl HitTest<'_> {
     /// can reach are ijk(x) + s with, per axis, s ∈ [⌊½ + v/h − ε⌋, ⌊½ + v/h + ε⌋] (centre) or
     /// s ∈ [⌈v/h − ε − ½ − half⌉, ⌊v/h + ε + ½ + half⌋] (surface: every voxel whose cube meets
     /// the moved cube's bounding box).
-    fn brick_may_hit(&self, bricks: &Bricks, b: &Brick, m: &MemberView, v: &Vector3, lin: f64) -> bool {
+    ///
+    /// A deformed member (`field`: its field at the brick's centre, already in `v`) departs
+    /// from that translation by at most `field.spread(r)` more, and its moved cubes are larger
+    /// by at most (‖∇u‖ ρ + ½ K ρ²)/h per axis, with ‖∇u‖ ≤ ‖∇u(c)‖ + K r over the brick.
+    fn brick_may_hit(&self, bricks: &Bricks, b: &Brick, m: &MemberView, v: &Vector3, lin: f64, field: Option<BrickField>) -> bool {
         let r = bricks.shift_radius;
         let inv = 1.0 / self.tumor.spacing_mm;
         // 1e-7 voxel covers the rounding of the composed map (its entries are ≲ 1e3).
-        let eps = lin * b.radius * inv + 1e-7;
+        let mut eps = lin * b.radius * inv + 1e-7;
+        let mut half = m.half;
+        if let Some(f) = field {
+            eps += f.spread(b.radius) * inv;
+            let rho = self.offset_radius;
+            let grow = ((f.jac + f.curv * b.radius) * rho + 0.5 * f.curv * rho * rho) * inv;
+            for h in &mut half {
+                *h += grow;
+            }
+        }
         let (mut lo, mut hi) = ([0i32; 3], [0i32; 3]);
         for a in 0..3 {
             let w = v[a] * inv;
             let (l, h) = match self.criterion {
                 Criterion::Centre => (ifloor(0.5 + w - eps), ifloor(0.5 + w + eps)),
-                Criterion::Surface => (-ifloor(0.5 + m.half[a] + eps - w), ifloor(w + eps + 0.5 + m.half[a])),
+                Criterion::Surface => (-ifloor(0.5 + half[a] + eps - w), ifloor(w + eps + 0.5 + half[a])),
             };
             if !(l >= -(r as i64) && h <= r as i64) {
                 return true;
@@ -554,23 +691,43 @@ impl HitTest<'_> {
     /// [`Bricks::refresh`] must have run since the last change.
     fn search(&self, bricks: &Bricks, member: usize, reach: f64, skip: impl Fn(u32) -> bool, mut visit: impl FnMut(f64, u32) -> bool) -> Option<(f64, u32)> {
         let (a, m, lin) = (&self.affines[member], &self.views[member], self.lin[member]);
+        let field = self.fields.get(member);
         for towards in [true, false] {
             for (&s, hot) in bricks.order.iter().zip(&bricks.hot) {
                 if hot.min_d > reach {
                     break;
                 }
-                let v = apply(a, &hot.centre) - hot.centre;
+                let mut v = apply(a, &hot.centre) - hot.centre;
+                let footprint = hot.radius + self.offset_radius;
+                let mut disp = v.norm() + lin * footprint + self.slack;
+                let mut bf = None;
+                if let Some(f) = field {
+                    // sup |u| first: most bricks are out of reach at the cost of the affine.
+                    if hot.min_d > disp + f.sup_mm {
+                        continue;
+                    }
+                    let g = BrickField::at(f, &hot.centre);
+                    v += g.u;
+                    disp = v.norm() + lin * footprint + g.spread(footprint) + self.slack;
+                    bf = Some(g);
+                }
                 if (v.dot(&hot.outward) < 0.0) != towards {
                     continue;
                 }
-                let disp = v.norm() + lin * (hot.radius + self.offset_radius) + self.slack;
                 if hot.min_d > disp {
                     continue;
                 }
                 let b = &bricks.slots[s];
-                if self.use_shift_tables && !self.brick_may_hit(bricks, b, m, &v, lin) {
+                if self.use_shift_tables && !self.brick_may_hit(bricks, b, m, &v, lin, bf) {
                     continue;
                 }
+                // A deformed member's displacement at a voxel x of the brick, linearised at the
+                // brick's centre: v + (L − I + ∇u(c))(x − c), within ½ K |x − c|² (and its
+                // footprint within ‖L − I + ∇u(c)‖ ρ + the same remainder at |x − c| + ρ).
+                let linearised = bf.map(|g| {
+                    let lj = Matrix3::new(a[0] - 1.0, a[1], a[2], a[4], a[5] - 1.0, a[6], a[8], a[9], a[10] - 1.0) + g.jacobian;
+                    (lj, lj.norm() * (1.0 + 1e-12), g.curv)
+                });
                 for c in &b.cells {
                     if c.min_d > disp {
                         break;
@@ -580,7 +737,16 @@ impl HitTest<'_> {
                         if d > disp {
                             break;
                         }
-                        if !skip(idx) && self.lands_inside(m, &b.pos[k]) && visit(d, idx) {
+                        let hit = match (field, &linearised) {
+                            (Some(f), Some((lj, ljn, curv))) => {
+                                let dx = b.pos[k] - hot.centre;
+                                let r = dx.norm() + self.offset_radius;
+                                let bound = (v + lj * dx).norm() + ljn * self.offset_radius + 0.5 * curv * r * r + 2.0 * crate::margin::deform::FIELD_ROUNDING_MM + self.slack;
+                                d <= bound && self.lands_inside_deformed(member, f, &b.pos[k])
+                            }
+                            _ => self.lands_inside(m, &b.pos[k]),
+                        };
+                        if !skip(idx) && hit && visit(d, idx) {
                             return Some((d, idx));
                         }
                     }

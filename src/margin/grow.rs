@@ -12,7 +12,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::error::MarginError;
-use crate::margin::bricks::{displacement_bounds, Bricks, HitTest};
+use crate::margin::bricks::{Bricks, HitTest};
 use crate::margin::risk::{upper_bound_95, Criterion, NearestRule, RiskModel};
 use crate::margin::{neighbours26, Roi};
 use crate::math::Point3;
@@ -112,8 +112,8 @@ pub fn overall_hits(roi: &Roi, model: &RiskModel, shell: &[u32], criterion: Crit
     let (centre, _) = roi.bounding_ball();
     let bricks = bricks_of(roi, shell);
     let lookup = roi.tumor_lookup();
-    let test = HitTest::new(&lookup, criterion, &model.affines);
-    let bounds = displacement_bounds(&model.affines, &test.lin, &centre, bricks.enclosing_radius(&centre) + test.offset_radius);
+    let test = HitTest::new(&lookup, criterion, &model.affines).with_fields(&model.fields);
+    let bounds = test.displacement_bounds(&centre, bricks.enclosing_radius(&centre) + test.offset_radius);
     let slack = test.slack;
     (0..model.len()).into_par_iter().filter(|&i| test.first_hit(&bricks, i, bounds[i] + slack).is_some()).count()
 }
@@ -127,10 +127,10 @@ struct Reach {
 }
 
 impl Reach {
-    fn cover(&mut self, model: &RiskModel, lin: &[f64], needed: f64) {
+    fn cover(&mut self, test: &HitTest, needed: f64) {
         if needed > self.radius {
             self.radius = needed + 1.0;
-            self.bounds = displacement_bounds(&model.affines, lin, &self.centre, self.radius);
+            self.bounds = test.displacement_bounds(&self.centre, self.radius);
         }
     }
 }
@@ -266,8 +266,7 @@ pub fn grow_with(roi: &Roi, model: &RiskModel, method: Method, opts: &GrowOption
     let n = model.len();
     let lookup = roi.tumor_lookup();
     let need_at_risk = opts.transfer_base == TransferBase::AtRisk;
-    let test = HitTest::new(&lookup, opts.criterion, &model.affines);
-    let lin = &test.lin;
+    let test = HitTest::new(&lookup, opts.criterion, &model.affines).with_fields(&model.fields);
     let slack = test.slack;
     let grow_mm = roi.footprint_growth(opts.criterion);
     let key_of = |idx: u32| match method {
@@ -328,7 +327,7 @@ pub fn grow_with(roi: &Roi, model: &RiskModel, method: Method, opts: &GrowOption
     }
     let mut reach = Reach { centre: roi.bounding_ball().0, radius: -1.0, bounds: Vec::new() };
     let mut shell_bricks = bricks_of(roi, &shell0);
-    reach.cover(model, lin, shell_bricks.enclosing_radius(&reach.centre) + test.offset_radius);
+    reach.cover(&test, shell_bricks.enclosing_radius(&reach.centre) + test.offset_radius);
     // The voxels added since the last scan, in bricks; `None` in the first iteration, where
     // they are the whole shell (`shell_bricks`, not built twice).
     let mut fresh_bricks: Option<Bricks> = None;
@@ -431,7 +430,7 @@ pub fn grow_with(roi: &Roi, model: &RiskModel, method: Method, opts: &GrowOption
             shell_bricks.insert(roi.geometry.unlinear(u as usize), u, roi.geometry.world_of(u as usize), roi.dist_mm[u as usize]);
         }
         shell_bricks.refresh();
-        reach.cover(model, lin, shell_bricks.enclosing_radius(&reach.centre) + test.offset_radius);
+        reach.cover(&test, shell_bricks.enclosing_radius(&reach.centre) + test.offset_radius);
         let added_bricks = bricks_of(roi, &fresh);
         spent[3] += t.elapsed().as_secs_f64();
         let added = entries_of(&fresh, &added_bricks, &reach.bounds, &mut spent);
@@ -479,6 +478,7 @@ pub fn risk_of_margin(roi: &Roi, model: &RiskModel, margin: &[u8], criterion: Cr
 mod tests {
     use super::*;
     use crate::margin::risk::{count_hits_brute_force, voxel_hits_brute_force, TumorLookup};
+    use crate::margin::bricks::displacement_bounds;
     use crate::math::{Iso3, Vector3};
     use crate::registration::ensemble::affine12;
     use crate::volume::Geometry;
@@ -653,6 +653,122 @@ mod tests {
                 assert!(misses > 0 && hits > 0, "the tables were consulted and decided both ways: {misses} misses, {hits} hits");
             }
         }
+    }
+
+    /// Deformed members (a smooth random field each): the engine reports a hit wherever some
+    /// point of the voxel's cube, mapped by the member's true non-linear map, lies in a tumor
+    /// voxel's cube (never optimistic), and only where such a point comes within a few
+    /// hundredths of a millimetre of one (nearly exact). The reference samples each cube at
+    /// 9³ points and maps every one; its slack is the image's gap between samples plus δ.
+    #[test]
+    fn deformed_members_are_never_optimistic_and_nearly_exact() {
+        let roi = ball_roi(4.0, 0.4, 5.0);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(21);
+        let nrm = Normal::new(0.0, 1.0).unwrap();
+        let aff: Vec<[f64; 12]> = (0..120)
+            .map(|_| {
+                let rv = Vector3::new(nrm.sample(&mut rng), nrm.sample(&mut rng), nrm.sample(&mut rng)) * 0.02;
+                let t = Vector3::new(nrm.sample(&mut rng), nrm.sample(&mut rng), nrm.sample(&mut rng)) * 0.5;
+                affine12(&crate::math::rigid_about(&Point3::new(2.0, 0.0, 0.0), &rv, &t))
+            })
+            .collect();
+        // A strong, short field: 1 mm per axis over 5 mm (strain up to ~0.5).
+        let prior = crate::margin::deform::Deformation { sd_mm: 1.0, length_mm: 5.0 };
+        let model = RiskModel::new(aff, 0.01).with_deformation(&prior, 4);
+        let lookup: TumorLookup = roi.tumor_lookup();
+        let h = roi.spacing_mm;
+        let tumor_cube_distance = |y: &Point3| -> f64 {
+            let f = (y - lookup.origin) / h;
+            let mut best = f64::INFINITY;
+            for k in (f.z.floor() as i64 - 2)..=(f.z.ceil() as i64 + 2) {
+                for j in (f.y.floor() as i64 - 2)..=(f.y.ceil() as i64 + 2) {
+                    for i in (f.x.floor() as i64 - 2)..=(f.x.ceil() as i64 + 2) {
+                        if i < 0 || j < 0 || k < 0 || i as usize >= lookup.dims[0] || j as usize >= lookup.dims[1] || k as usize >= lookup.dims[2] {
+                            continue;
+                        }
+                        if lookup.tumor[i as usize + lookup.dims[0] * (j as usize + lookup.dims[1] * k as usize)] == 0 {
+                            continue;
+                        }
+                        let d = Vector3::new((f.x - i as f64).abs() - 0.5, (f.y - j as f64).abs() - 0.5, (f.z - k as f64).abs() - 0.5).map(|v| v.max(0.0));
+                        best = best.min(d.norm() * h);
+                    }
+                }
+            }
+            best
+        };
+        let n = 7;
+        let mut checked = [0usize; 2];
+        for grow_by in [0.0, 0.8, 2.0] {
+            let solid: Vec<u8> = roi.dist_mm.iter().map(|&d| (d <= grow_by) as u8).collect();
+            let shell = shell_of(&roi, &solid).unwrap();
+            let pts: Vec<Point3> = shell.iter().map(|&i| roi.geometry.world_of(i as usize)).collect();
+            let bricks = bricks_of(&roi, &shell);
+            let test = HitTest::new(&lookup, Criterion::Surface, &model.affines).with_fields(&model.fields);
+            let (c, _) = roi.bounding_ball();
+            let bounds = test.displacement_bounds(&c, bricks.enclosing_radius(&c) + test.offset_radius);
+            let mut plain = HitTest::new(&lookup, Criterion::Surface, &model.affines).with_fields(&model.fields);
+            plain.use_shift_tables = false;
+            for i in (0..model.len()).step_by(12) {
+                let f = &model.fields[i];
+                let got: std::collections::HashSet<u32> = test.all_hits(&bricks, i, bounds[i] + test.slack).into_iter().collect();
+                assert_eq!(test.first_hit(&bricks, i, bounds[i] + test.slack), plain.first_hit(&bricks, i, bounds[i] + test.slack), "member {i}");
+                // Sample spacing h/(n−1); the image's gap between samples is at most
+                // ‖M‖ times half the sampling diagonal.
+                let gap = (1.0 + 0.05 + f.gradient_bound) * h / (n - 1) as f64 * 3f64.sqrt() / 2.0;
+                let delta = 0.5 * f.curvature_bound * (h * 3f64.sqrt() / 2.0).powi(2);
+                for (&v, x) in shell.iter().zip(&pts) {
+                    let mut nearest = f64::INFINITY;
+                    for (a, b, cc) in itertools_grid(n) {
+                        let xp = x + Vector3::new(a, b, cc) * h;
+                        nearest = nearest.min(tumor_cube_distance(&model.true_position(i, &xp)));
+                    }
+                    if nearest <= 0.0 {
+                        assert!(got.contains(&v), "member {i}: voxel {v} truly meets the tumor and was missed");
+                        checked[0] += 1;
+                    } else if got.contains(&v) {
+                        assert!(nearest <= gap + delta + 2e-3, "member {i}: voxel {v} reported, but its image stays {nearest:.4} mm from the tumor (slack {:.4})", gap + delta);
+                        checked[1] += 1;
+                    }
+                }
+            }
+        }
+        eprintln!("deformed members: {} true contacts found, {} reported within the slack", checked[0], checked[1]);
+        assert!(checked[0] > 50, "true contacts checked: {checked:?}");
+    }
+
+    /// The growth under deformed members: its incremental risk equals the risk of its final
+    /// shell computed afresh, it meets α, and the fields make the margin thicker than the
+    /// same members without them.
+    #[test]
+    fn growth_under_deformed_members_meets_alpha_and_is_thicker() {
+        let roi = ball_roi(3.0, 0.5, 7.0);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(10);
+        let nrm = Normal::new(0.0, 1.0).unwrap();
+        let aff: Vec<[f64; 12]> = (0..400)
+            .map(|_| {
+                let rv = Vector3::new(nrm.sample(&mut rng), nrm.sample(&mut rng), nrm.sample(&mut rng)) * 0.02;
+                let t = Vector3::new(nrm.sample(&mut rng), nrm.sample(&mut rng), nrm.sample(&mut rng)) * 0.4;
+                affine12(&crate::math::rigid_about(&Point3::new(8.0, 0.0, 0.0), &rv, &t))
+            })
+            .collect();
+        let rigid = RiskModel::new(aff.clone(), 0.01);
+        let deformed = RiskModel::new(aff, 0.01).with_deformation(&crate::margin::deform::Deformation { sd_mm: 0.6, length_mm: 8.0 }, 3);
+        let opts = GrowOptions { alpha: 0.05, ..Default::default() };
+        let volume = |r: &GrowResult| r.margin.iter().filter(|&&m| m != 0).count();
+        let a = grow(&roi, &rigid, Method::Variable, &opts, None).unwrap();
+        let b = grow(&roi, &deformed, Method::Variable, &opts, None).unwrap();
+        assert!(b.risk <= 0.05, "risk {}", b.risk);
+        assert_eq!(b.hits, overall_hits(&roi, &deformed, &b.shell, Criterion::Surface));
+        assert!(volume(&b) as f64 > 1.3 * volume(&a) as f64, "deformed {} vs rigid {} voxels", volume(&b), volume(&a));
+        // The rigid margin does not keep α under the deformed members.
+        let (hits, n) = risk_of_margin(&roi, &deformed, &a.margin, Criterion::Surface).unwrap();
+        assert!(hits as f64 / n as f64 > 0.05, "{hits}/{n}");
+    }
+
+    /// The n³ offsets (voxel units, −½ … ½) of a cube sampled at n points per axis.
+    fn itertools_grid(n: usize) -> impl Iterator<Item = (f64, f64, f64)> {
+        let t = move |s: usize| s as f64 / (n - 1) as f64 - 0.5;
+        (0..n * n * n).map(move |q| (t(q % n), t(q / n % n), t(q / (n * n))))
     }
 
     #[test]

@@ -2,6 +2,7 @@
 //! the growth loop.
 
 pub mod bricks;
+pub mod deform;
 pub mod edt;
 pub mod grow;
 pub mod risk;

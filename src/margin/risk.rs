@@ -33,6 +33,10 @@ pub struct RiskModel {
     cov: M12,
     /// Variance added to every axis (voxel quantisation, h²/12), mm².
     pub regularisation_mm2: f64,
+    /// Each member's deformation field ([`crate::margin::deform`]), or none (rigid members).
+    pub fields: Vec<crate::margin::deform::Field>,
+    /// The fields' variance per axis (σ², mm²), added to Σ(p) for the point risk.
+    pub field_var_mm2: f64,
 }
 
 #[inline]
@@ -59,7 +63,24 @@ impl RiskModel {
             cov.ger(1.0, &d, &d, 1.0);
         }
         cov /= (affines.len().max(2) - 1) as f64;
-        Self { affines, mean, cov, regularisation_mm2 }
+        Self { affines, mean, cov, regularisation_mm2, fields: Vec::new(), field_var_mm2: 0.0 }
+    }
+
+    /// The same members, each with its own deformation field drawn from `prior` (member i's
+    /// field is a function of the seed and i alone).
+    pub fn with_deformation(mut self, prior: &crate::margin::deform::Deformation, seed: u64) -> Self {
+        self.fields = crate::margin::deform::fields(prior, seed, self.affines.len());
+        self.field_var_mm2 = prior.sd_mm * prior.sd_mm;
+        self
+    }
+
+    /// Member i's true position of the displayed point `p` (its affine, and its field).
+    pub fn true_position(&self, i: usize, p: &Point3) -> Point3 {
+        let y = apply(&self.affines[i], p);
+        match self.fields.get(i) {
+            Some(f) => y + f.at(p),
+            None => y,
+        }
     }
 
     pub fn len(&self) -> usize {
@@ -116,7 +137,7 @@ impl RiskModel {
     pub fn precision_at(&self, p: &Point3) -> (Point3, Matrix3, Matrix3) {
         let (mu, mut s) = self.position_stats(p);
         for a in 0..3 {
-            s[(a, a)] += self.regularisation_mm2;
+            s[(a, a)] += self.regularisation_mm2 + self.field_var_mm2;
         }
         let inv = s.try_inverse().unwrap_or_else(|| Matrix3::identity() / self.regularisation_mm2.max(1e-12));
         (mu, s, inv)

@@ -347,6 +347,10 @@ fn scenario_config(config: &Config, opts: &ValidateOptions, sc: &Scenario) -> Re
     if let Some(tau) = sc.tool_offset_prior_mm {
         cfg.registration.icp.tool_offset_prior_mm = Some(tau);
     }
+    if let Some((sd, length)) = sc.deformation_prior {
+        cfg.ensemble.error_sources.deformation_sd_mm = sd;
+        cfg.ensemble.error_sources.deformation_length_mm = length;
+    }
     if let Some(s) = sc.sigma_as_given {
         cfg.ensemble.noise_sd_mm = NoiseSd::Mm(s);
         cfg.ensemble.noise_sd_from_residuals = false;

@@ -76,6 +76,10 @@ pub struct Scenario {
     /// prior of this σ (mm; `registration.icp.tool_offset_prior_mm`).
     #[serde(default)]
     pub tool_offset_prior_mm: Option<f64>,
+    /// Model setting: the deformation prior, σ per axis and correlation length (mm;
+    /// `ensemble.error_sources.deformation_sd_mm`, `deformation_length_mm`).
+    #[serde(default)]
+    pub deformation_prior: Option<(f64, f64)>,
 }
 
 /// Ranges of the initial guess's error at the swab: a translation of `mm[0]`–`mm[1]` in a
@@ -105,6 +109,7 @@ impl Scenario {
             truth: TumorTruth::Segmentation,
             tool_offset_sd_mm: 0.0,
             segmentation_offset_sd_mm: 0.0,
+            deformation_prior: None,
             sigma_as_given: None,
             partial_volume_uncorrected: false,
             guess_error: None,
@@ -119,6 +124,11 @@ impl Scenario {
 pub const TOOL_WRIST_TILT_DEG: f64 = 40.0;
 /// The tool-tip offset prior of `tool-offset-1mm-estimated` (mm).
 pub const TOOL_OFFSET_PRIOR_MM: f64 = 1.0;
+
+/// `deformation-2mm-modelled`'s prior (σ per axis, correlation length; mm): what a planner
+/// would state for "up to about 2 mm, smooth over a centimetre" (|u| has an RMS of σ√3 ≈ 2.1 mm),
+/// not fitted to the scenario's wave.
+pub const DEFORMATION_PRIOR: (f64, f64) = (1.2, 10.0);
 
 /// Five tumors: sizes 15–30 mm, spheres, an ellipsoid and lobulated ones, endophytic to
 /// mostly exophytic, at different sites of the exposed side.
@@ -182,6 +192,11 @@ pub fn scenarios() -> Vec<Scenario> {
             ..b("tool-offset-1mm-estimated", "the same 1 mm tool-tip error, a swab with the wrist articulated (the tip's axis within 40° of the shaft's), the offset estimated with the pose from the orientations (registration.icp.tool_offset_prior_mm: 1.0)")
         },
         Scenario { deformation: Some((2.0, 40.0)), expect_kept: false, ..b("deformation-2mm", "tissue deformed between CT and surgery: a 2 mm, 40 mm-wavelength wave with its crest at the tumor") },
+        Scenario {
+            deformation: Some((2.0, 40.0)),
+            deformation_prior: Some(DEFORMATION_PRIOR),
+            ..b("deformation-2mm-modelled", "the same deformation, with ensemble.error_sources.deformation_sd_mm: 1.2 and deformation_length_mm: 10 (a smooth random field per member)")
+        },
         Scenario { segmentation_offset_mm: 0.5, expect_kept: false, ..b("segmentation-dilated", "the segmented organ surface 0.5 mm outside the true one") },
         Scenario { segmentation_offset_mm: -0.5, expect_kept: false, ..b("segmentation-eroded", "the segmented organ surface 0.5 mm inside the true one") },
         Scenario { segmentation_offset_mm: 0.5, alternate_offset_sign: true, segmentation_offset_sd_mm: 0.5, ..b("segmentation-modelled", "0.5 mm dilated and eroded in turn, with ensemble.error_sources.segmentation_offset_sd_mm: 0.5") },

@@ -247,16 +247,21 @@ pub(crate) fn run_surgery(sc: &Scenario, worlds: &[World], cfg: &Config, opts: &
     let run = plan.ensemble(w.target.as_ref(), &nominal, &())?;
     clock.lap(&mut prof, "ensemble");
 
-    let model = crate::pipeline::risk_model(&run.ensemble, cfg.margin.exclude_wrong_fits, cfg.grid.spacing_mm, cfg.margin.quantisation_variance);
+    let model = crate::pipeline::risk_model_of(&run.ensemble, &plan.config);
     // A point truly at y (CT frame) is, during surgery, at D(y), and is displayed at
     // E_true D(y) with E_true = nominal · truth⁻¹.
     let e_true = nominal.image_from_robot * truth_image_from_robot.inverse();
     let moved = |y: &Point3| e_true * reality.deformation.map_or(*y, |d| d.apply(y));
     let probes = w.plan_case.tumor_probe_points();
     let (c, boundary) = (probes[0], &probes[1..]);
-    let ens_rms = |pts: &[Point3]| (run.ensemble.members.iter().map(|m| rms_displacement(pts, |p| m.error * p).powi(2)).sum::<f64>() / run.ensemble.len().max(1) as f64).sqrt();
+    // The members' deformation fields (independent of their registrations) add in quadrature.
+    let field_ms = |pts: &[Point3]| model.fields.iter().map(|f| pts.iter().map(|p| f.at(p).norm_squared()).sum::<f64>() / pts.len().max(1) as f64).sum::<f64>() / model.fields.len().max(1) as f64;
+    let ens_rms = |pts: &[Point3]| (run.ensemble.members.iter().map(|m| rms_displacement(pts, |p| m.error * p).powi(2)).sum::<f64>() / run.ensemble.len().max(1) as f64 + field_ms(pts)).sqrt();
     let unreg = RiskModel::new(model.affines.clone(), 0.0);
-    let (mu, cov) = unreg.position_stats(&c);
+    let (mu, mut cov) = unreg.position_stats(&c);
+    for a in 0..3 {
+        cov[(a, a)] += model.field_var_mm2;
+    }
     // Where the point displayed at c truly is (the deformation inverted to first order).
     let y = e_true.inverse() * c;
     let y = reality.deformation.map_or(y, |d| y - (d.apply(&y) - y));
@@ -288,7 +293,7 @@ pub(crate) fn run_surgery(sc: &Scenario, worlds: &[World], cfg: &Config, opts: &
             Some(m) => m,
             None => {
                 let prefix = crate::registration::Ensemble { members: run.ensemble.members[..n.min(run.ensemble.len())].to_vec() };
-                crate::pipeline::risk_model(&prefix, cfg.margin.exclude_wrong_fits, cfg.grid.spacing_mm, cfg.margin.quantisation_variance)
+                crate::pipeline::risk_model_of(&prefix, &plan.config)
             }
         };
         models.push((n, m));
@@ -338,7 +343,7 @@ pub(crate) fn out_of_sample(worlds: &[World], cfg: &Config, kept: Kept, n: usize
     for k in 0..n {
         plan.config.seed = cfg.seed.wrapping_add(1_000_003 * (k as u64 + 1));
         let ens = plan.ensemble(w.target.as_ref(), &nominal, &())?.ensemble;
-        let model = crate::pipeline::risk_model(&ens, cfg.margin.exclude_wrong_fits, cfg.grid.spacing_mm, cfg.margin.quantisation_variance);
+        let model = crate::pipeline::risk_model_of(&ens, &plan.config);
         for (j, (_, _, _, m)) in margins.iter().enumerate() {
             let (hits, n) = crate::margin::grow::risk_of_margin(&w.roi, &model, m, cfg.margin.criterion)?;
             risks[j].push(hits as f64 / n.max(1) as f64);
