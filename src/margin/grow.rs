@@ -659,19 +659,11 @@ mod tests {
     /// point of the voxel's cube, mapped by the member's true non-linear map, lies in a tumor
     /// voxel's cube (never optimistic), and only where such a point comes within a few
     /// hundredths of a millimetre of one (nearly exact). The reference samples each cube at
-    /// 9³ points and maps every one; its slack is the image's gap between samples plus δ.
+    /// 7³ points and maps every one; its slack is the image's gap between samples plus δ.
     #[test]
     fn deformed_members_are_never_optimistic_and_nearly_exact() {
         let roi = ball_roi(4.0, 0.4, 5.0);
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(21);
-        let nrm = Normal::new(0.0, 1.0).unwrap();
-        let aff: Vec<[f64; 12]> = (0..120)
-            .map(|_| {
-                let rv = Vector3::new(nrm.sample(&mut rng), nrm.sample(&mut rng), nrm.sample(&mut rng)) * 0.02;
-                let t = Vector3::new(nrm.sample(&mut rng), nrm.sample(&mut rng), nrm.sample(&mut rng)) * 0.5;
-                affine12(&crate::math::rigid_about(&Point3::new(2.0, 0.0, 0.0), &rv, &t))
-            })
-            .collect();
+        let aff = rigid_members(120, 21, 0.02, 0.5, Point3::new(2.0, 0.0, 0.0));
         // A strong, short field: 1 mm per axis over 5 mm (strain up to ~0.5).
         let prior = crate::margin::deform::Deformation { sd_mm: 1.0, length_mm: 5.0 };
         let model = RiskModel::new(aff, 0.01).with_deformation(&prior, 4);
@@ -742,15 +734,7 @@ mod tests {
     #[test]
     fn growth_under_deformed_members_meets_alpha_and_is_thicker() {
         let roi = ball_roi(3.0, 0.5, 7.0);
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(10);
-        let nrm = Normal::new(0.0, 1.0).unwrap();
-        let aff: Vec<[f64; 12]> = (0..400)
-            .map(|_| {
-                let rv = Vector3::new(nrm.sample(&mut rng), nrm.sample(&mut rng), nrm.sample(&mut rng)) * 0.02;
-                let t = Vector3::new(nrm.sample(&mut rng), nrm.sample(&mut rng), nrm.sample(&mut rng)) * 0.4;
-                affine12(&crate::math::rigid_about(&Point3::new(8.0, 0.0, 0.0), &rv, &t))
-            })
-            .collect();
+        let aff = rigid_members(400, 10, 0.02, 0.4, Point3::new(8.0, 0.0, 0.0));
         let rigid = RiskModel::new(aff.clone(), 0.01);
         let deformed = RiskModel::new(aff, 0.01).with_deformation(&crate::margin::deform::Deformation { sd_mm: 0.6, length_mm: 8.0 }, 3);
         let opts = GrowOptions { alpha: 0.05, ..Default::default() };
@@ -763,6 +747,21 @@ mod tests {
         // The rigid margin does not keep α under the deformed members.
         let (hits, n) = risk_of_margin(&roi, &deformed, &a.margin, Criterion::Surface).unwrap();
         assert!(hits as f64 / n as f64 > 0.05, "{hits}/{n}");
+    }
+
+    /// `n` rigid members about `about`: rotation vectors and translations with independent
+    /// N(0, rot²) (rad) and N(0, mm²) components, from `seed`.
+    fn rigid_members(n: usize, seed: u64, rot: f64, mm: f64, about: Point3) -> Vec<[f64; 12]> {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let nrm = Normal::new(0.0, 1.0).unwrap();
+        let mut v = || Vector3::new(nrm.sample(&mut rng), nrm.sample(&mut rng), nrm.sample(&mut rng));
+        (0..n)
+            .map(|_| {
+                let rv = v() * rot;
+                let t = v() * mm;
+                affine12(&crate::math::rigid_about(&about, &rv, &t))
+            })
+            .collect()
     }
 
     /// The n³ offsets (voxel units, −½ … ½) of a cube sampled at n points per axis.
