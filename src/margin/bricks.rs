@@ -737,6 +737,9 @@ impl HitTest<'_> {
                         if d > disp {
                             break;
                         }
+                        if skip(idx) {
+                            continue;
+                        }
                         let hit = match (field, &linearised) {
                             (Some(f), Some((lj, ljn, curv))) => {
                                 let dx = b.pos[k] - hot.centre;
@@ -746,7 +749,7 @@ impl HitTest<'_> {
                             }
                             _ => self.lands_inside(m, &b.pos[k]),
                         };
-                        if !skip(idx) && hit && visit(d, idx) {
+                        if hit && visit(d, idx) {
                             return Some((d, idx));
                         }
                     }
