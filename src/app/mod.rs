@@ -285,7 +285,13 @@ pub struct CheckSummary {
     pub risk_upper_95: f64,
     pub criterion: Criterion,
     pub alpha: Option<f64>,
+    /// The deformation prior the run was planned with, under which it is scored too.
+    pub deformation: Option<crate::margin::deform::Deformation>,
 }
+
+/// Seed of the deformation fields `check` draws (independent of any plan's: a plan draws from
+/// its own seed).
+pub const CHECK_DEFORMATION_SEED: u64 = 0x0063_6865_636b;
 
 /// The risk of an existing margin (`<run>/margin.seg.nrrd`, segment `segment`) under another
 /// ensemble (`ensemble.csv` format).
@@ -317,7 +323,17 @@ pub fn check(run_dir: &Path, ensemble_csv: &Path, segment: &str, criterion: Crit
     let report: Option<serde_json::Value> = std::fs::read_to_string(run_dir.join("report.json")).ok().and_then(|t| serde_json::from_str(&t).ok());
     let alpha = report.as_ref().and_then(|r| r.pointer("/config/margin/alpha")).and_then(|v| v.as_f64());
     let ens = Ensemble::read_csv(ensemble_csv)?;
-    let model = crate::pipeline::risk_model(&ens, false, sp[0], false);
+    let mut model = crate::pipeline::risk_model(&ens, false, sp[0], false);
+    // A plan grown with a deformation source is scored with one too: the run's prior, fields
+    // of a seed of their own (not the plan's fields).
+    let num = |p: &str| report.as_ref().and_then(|r| r.pointer(p)).and_then(|v| v.as_f64());
+    let deformation = match (num("/config/ensemble/error_sources/deformation_sd_mm"), num("/config/ensemble/error_sources/deformation_length_mm")) {
+        (Some(sd_mm), Some(length_mm)) if sd_mm > 0.0 && sd_mm.is_finite() && (2.0..=500.0).contains(&length_mm) => Some(crate::margin::deform::Deformation { sd_mm, length_mm }),
+        _ => None,
+    };
+    if let Some(d) = &deformation {
+        model = model.with_deformation(d, CHECK_DEFORMATION_SEED);
+    }
     let roi = Roi::from_grid(g, tumor.data, vec![0; margin.data.len()], 0.0);
     let (hits, n) = risk_of_margin(&roi, &model, &margin.data, criterion)?;
     Ok(CheckSummary {
@@ -330,6 +346,7 @@ pub fn check(run_dir: &Path, ensemble_csv: &Path, segment: &str, criterion: Crit
         risk_upper_95: upper_bound_95(hits, n),
         criterion,
         alpha,
+        deformation,
     })
 }
 

@@ -91,11 +91,12 @@ impl PhantomSummary {
 impl CheckSummary {
     pub fn text(&self) -> String {
         format!(
-            "risk of '{}' in {} under {} ({} members, {} criterion): {:.4} (one-sided 95 % upper bound {:.4}){}\n",
+            "risk of '{}' in {} under {} ({} members{}, {} criterion): {:.4} (one-sided 95 % upper bound {:.4}){}\n",
             self.segment,
             self.run_dir.display(),
             self.ensemble.display(),
             self.members,
+            self.deformation.map(|d| format!(", each with a deformation field of σ {} mm, ℓ {} mm as the run was planned", d.sd_mm, d.length_mm)).unwrap_or_default(),
             self.criterion,
             self.risk,
             self.risk_upper_95,

@@ -242,7 +242,7 @@ pub fn notes(reg: &RegistrationSummary, config: &Config) -> Vec<String> {
     }
     if let Some(d) = config.ensemble.error_sources.deformation() {
         n.push(format!(
-            "every member carries its own smooth random tissue displacement around the tumor (ensemble.error_sources: σ {} mm per axis, correlation length {} mm), independent of its registration: the risk covers a deformation of that size that the swab does not show; a swab that does show one is still flagged by the model check below.",
+            "every member carries its own smooth random tissue displacement around the tumor (ensemble.error_sources: σ {} mm per axis, correlation length {} mm), independent of its registration: the risk covers a deformation of that size that the swab does not show; a swab that does show one is still flagged by the model check.",
             d.sd_mm, d.length_mm
         ));
     }
