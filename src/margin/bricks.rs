@@ -698,6 +698,11 @@ impl HitTest<'_> {
                     break;
                 }
                 let mut v = apply(a, &hot.centre) - hot.centre;
+                // Which pass a brick belongs to follows the member's affine part (for a deformed
+                // member too: its field is evaluated once per brick, in that brick's pass).
+                if (v.dot(&hot.outward) < 0.0) != towards {
+                    continue;
+                }
                 let footprint = hot.radius + self.offset_radius;
                 let mut disp = v.norm() + lin * footprint + self.slack;
                 let mut bf = None;
@@ -710,9 +715,6 @@ impl HitTest<'_> {
                     v += g.u;
                     disp = v.norm() + lin * footprint + g.spread(footprint) + self.slack;
                     bf = Some(g);
-                }
-                if (v.dot(&hot.outward) < 0.0) != towards {
-                    continue;
                 }
                 if hot.min_d > disp {
                     continue;
