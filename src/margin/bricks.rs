@@ -399,11 +399,6 @@ impl<'a> HitTest<'a> {
         self
     }
 
-    /// Whether the members carry deformation fields.
-    pub fn deformed(&self) -> bool {
-        !self.fields.is_empty()
-    }
-
     /// For every member, an upper bound on its displacement over the ball (centre, radius):
     /// [`displacement_bounds`] plus the field's bound sup |u|.
     pub fn displacement_bounds(&self, centre: &Point3, radius: f64) -> Vec<f64> {
