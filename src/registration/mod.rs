@@ -5,6 +5,7 @@ pub mod ensemble;
 pub mod check;
 pub mod global;
 pub mod grid;
+pub mod guidance;
 pub mod icp;
 pub mod io;
 pub mod target;
