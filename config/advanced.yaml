@@ -71,5 +71,9 @@ margin:
   exclude_wrong_fits: false    # true: leave wrong-fit members out of the risk (stated in the report)
   quantisation_variance: false # true: add h^2/12 per axis to the ranking covariance (the old rule)
   methods: both                # variable | uniform | both
+structures: []                # structures the cut must not enter, each scored under the ensemble, e.g.
+                               #   - segment: collecting system   # a segment of the segmentation
+                               #     tolerance: 0.05              # accepted probability of entering it
+                               #     file: null                   # another .seg.nrrd that holds it
 report:
   calibration: null             # a `safemargin validate` validate.json to show in report.html

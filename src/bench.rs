@@ -75,6 +75,12 @@ pub struct BenchReport {
     pub mean_icp_iterations: f64,
     pub distance_fields_s: f64,
     pub margins: Vec<BenchMargin>,
+    /// The structures at risk under every margin (the phantom's collecting system), and how
+    /// many structure × margin scores that was.
+    #[serde(default)]
+    pub structures_s: f64,
+    #[serde(default)]
+    pub structure_scores: usize,
     pub outputs_s: f64,
     pub end_to_end_s: f64,
     pub peak_rss_mib: f64,
@@ -277,6 +283,9 @@ impl BenchReport {
         for m in &r.margins {
             let _ = writeln!(s, "  growth ({:<8})      {:8.2} s  ({} iterations, risk {:.4}, {:.2} cm³)", m.method, m.seconds, m.iterations, m.risk, m.margin_volume_cm3);
         }
+        if r.structure_scores > 0 {
+            let _ = writeln!(s, "  structures at risk    {:8.2} s  ({} structure × margin scores)", r.structures_s, r.structure_scores);
+        }
         if outputs {
             let _ = writeln!(s, "  outputs               {:8.2} s", r.outputs_s);
         }
@@ -333,6 +342,8 @@ pub fn run(config: Config, real_kidney: Option<(&Path, &str)>, write_outputs: bo
             .zip(&t.growth_s)
             .map(|(m, (_, s))| BenchMargin { method: m.method.to_string(), seconds: *s, iterations: m.log.len().saturating_sub(1), risk: m.risk, margin_volume_cm3: crate::displayed::margin_voxels(&result.roi, &m.margin).iter().filter(|&&v| v != 0).count() as f64 * result.roi.voxel_volume_mm3() / 1000.0 })
             .collect(),
+        structures_s: t.structures_s,
+        structure_scores: result.structures.len(),
         outputs_s,
         end_to_end_s,
         peak_rss_mib: peak_rss_mib(),

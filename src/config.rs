@@ -407,7 +407,51 @@ pub struct Config {
     pub registration: RegistrationConfig,
     pub ensemble: EnsembleConfig,
     pub margin: MarginConfig,
+    /// Structures the cut must not enter (the collecting system, a vessel), each scored under
+    /// the same ensemble as the tumor ([`crate::margin::structure`]).
+    pub structures: Vec<StructureSpec>,
     pub report: ReportConfig,
+}
+
+/// The tolerance of a structure named without one (`--structure NAME`).
+pub const DEFAULT_STRUCTURE_TOLERANCE: f64 = 0.05;
+
+fn default_structure_tolerance() -> f64 {
+    DEFAULT_STRUCTURE_TOLERANCE
+}
+
+/// A structure at risk: a segment, where to find it, and the probability of entering it that
+/// the surgeon accepts.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StructureSpec {
+    /// The segment: its name (case-insensitive) or label value, as `--kidney-segment`.
+    pub segment: String,
+    /// Accepted probability that the cut enters it, (0, 1): the one-sided 95 % upper bound of
+    /// its risk is compared with it.
+    #[serde(default = "default_structure_tolerance")]
+    pub tolerance: f64,
+    /// The segmentation holding it (`null`: the case's own).
+    #[serde(default)]
+    pub file: Option<PathBuf>,
+}
+
+impl StructureSpec {
+    /// `SEGMENT[:TOLERANCE]` (the command line's form): the tolerance after the last `:`
+    /// when that parses as a number.
+    pub fn parse(s: &str) -> Result<Self, String> {
+        let (segment, tolerance) = match s.rsplit_once(':') {
+            Some((name, t)) if t.trim().parse::<f64>().is_ok() => (name.trim(), t.trim().parse::<f64>().unwrap_or(DEFAULT_STRUCTURE_TOLERANCE)),
+            _ => (s.trim(), DEFAULT_STRUCTURE_TOLERANCE),
+        };
+        if segment.is_empty() {
+            return Err(format!("'{s}': a structure needs a segment name (SEGMENT[:TOLERANCE])"));
+        }
+        if !(tolerance > 0.0 && tolerance < 1.0) {
+            return Err(format!("'{s}': the tolerance {tolerance} must be in (0, 1)"));
+        }
+        Ok(Self { segment: segment.to_string(), tolerance, file: None })
+    }
 }
 
 /// What `report.html` includes beyond the run itself.
@@ -427,6 +471,7 @@ impl Default for Config {
             registration: RegistrationConfig::default(),
             ensemble: EnsembleConfig::default(),
             margin: MarginConfig::default(),
+            structures: Vec::new(),
             report: ReportConfig::default(),
         }
     }
@@ -479,6 +524,14 @@ impl Config {
 
     /// Check every field; the error names the field and the value.
     pub fn validate(&self) -> Result<(), ConfigError> {
+        for (i, st) in self.structures.iter().enumerate() {
+            if st.segment.trim().is_empty() {
+                return Err(ConfigError::field(&format!("structures[{i}].segment"), "\"\"", "must name a segment"));
+            }
+            if !(st.tolerance > 0.0 && st.tolerance < 1.0) {
+                return Err(ConfigError::field(&format!("structures[{i}].tolerance"), st.tolerance, "must be in (0, 1)"));
+            }
+        }
         if let Some(p) = &self.report.calibration {
             if !p.is_file() {
                 return Err(ConfigError::field("report.calibration", p.display(), "no such file (a `safemargin validate` validate.json)"));

@@ -18,6 +18,7 @@ use serde::Serialize;
 use crate::config::{Config, Methods, NoiseEstimate};
 use crate::error::{MarginError, Result, VolumeError};
 use crate::margin::grow::{grow_with, GrowCache, GrowResult, Method};
+use crate::margin::structure::{structure_hits, StructureHits};
 use crate::margin::{RiskModel, Roi};
 use crate::math::{Iso3, Point3, Vector3};
 use crate::mesh::{extract_surface, TriMesh};
@@ -85,7 +86,23 @@ pub struct Case {
     pub tumor_source: Mask,
     /// Kidney ∪ tumor surface: what the swab touches.
     pub surface: TriMesh,
+    /// The structures the cut must not enter, scored under every margin
+    /// ([`crate::margin::structure`]): the built-in phantom's collecting system, or what the
+    /// configuration names ([`Case::set_structures`]).
+    pub structures: Vec<Structure>,
 }
+
+/// A structure at risk: its name, the accepted probability of entering it, and its mask (on
+/// the grid it was segmented on).
+#[derive(Debug, Clone)]
+pub struct Structure {
+    pub name: String,
+    pub tolerance: f64,
+    pub mask: Mask,
+}
+
+/// The built-in phantom's structure at risk.
+pub const COLLECTING_SYSTEM: &str = "collecting system";
 
 /// A tumor touching the image edge could need margin outside the image.
 pub fn check_tumor_not_at_edge(tumor: &Mask) -> std::result::Result<(), MarginError> {
@@ -129,10 +146,46 @@ fn crop_pair(kidney: &Mask, tumor: &Mask, pad_mm: f64) -> std::result::Result<(M
 impl Case {
     /// The built-in default: a procedural kidney phantom with a tumor.
     pub fn phantom(placement: &TumorPlacement, seed: u64, smoothing: usize) -> Result<Self> {
-        let PhantomCase { kidney, tumor, .. } = crate::phantom::procedural_kidney(placement, seed)?;
+        let PhantomCase { kidney, tumor, collecting_system, .. } = crate::phantom::procedural_kidney(placement, seed)?;
         check_tumor_not_at_edge(&tumor)?;
         let source_geometry = kidney.geometry.clone();
-        Self::assemble(CaseSource::Phantom { seed, placement: *placement }, source_geometry, kidney, tumor, None, None, smoothing)
+        let mut case = Self::assemble(CaseSource::Phantom { seed, placement: *placement }, source_geometry, kidney, tumor, None, None, smoothing)?;
+        if collecting_system.count() > 0 {
+            let mask = crop_to_set(&collecting_system)?;
+            case.structures.push(Structure { name: COLLECTING_SYSTEM.into(), tolerance: crate::config::DEFAULT_STRUCTURE_TOLERANCE, mask });
+        }
+        Ok(case)
+    }
+
+    /// Score the structures `specs` names instead of the case's own (none: keep those). A
+    /// structure is the segment of its `file`, else of `segmentation` (the case's own), else
+    /// (the built-in phantom) one of the case's structures by name.
+    pub fn set_structures(&mut self, specs: &[crate::config::StructureSpec], segmentation: Option<&Path>) -> Result<()> {
+        if specs.is_empty() {
+            return Ok(());
+        }
+        let mut out = Vec::with_capacity(specs.len());
+        for spec in specs {
+            let mask = match spec.file.as_deref().or(segmentation) {
+                Some(path) => {
+                    let m = Segmentation::load(path)?.mask(&SegmentSelector::parse(&spec.segment))?;
+                    if m.count() == 0 {
+                        return Err(VolumeError::EmptySegment { path: path.to_path_buf(), what: format!("structure '{}'", spec.segment), label: 0 }.into());
+                    }
+                    crop_to_set(&m)?
+                }
+                None => match self.structures.iter().find(|s| s.name.eq_ignore_ascii_case(spec.segment.trim())) {
+                    Some(s) => s.mask.clone(),
+                    None => {
+                        let have: Vec<&str> = self.structures.iter().map(|s| s.name.as_str()).collect();
+                        return Err(VolumeError::Geometry(format!("no structure '{}' in this case (it has: {}); give its segmentation as the structure's file", spec.segment, if have.is_empty() { "none".to_string() } else { have.join(", ") })).into());
+                    }
+                },
+            };
+            out.push(Structure { name: spec.segment.trim().to_string(), tolerance: spec.tolerance, mask });
+        }
+        self.structures = out;
+        Ok(())
     }
 
     /// From files: kidney (and tumor) segments of a segmentation, the tumor optionally from a
@@ -209,7 +262,7 @@ impl Case {
         if surface.is_empty() {
             return Err(VolumeError::Geometry("kidney surface is empty".into()).into());
         }
-        Ok(Self { source, source_geometry, kidney, tumor, tumor_source, surface })
+        Ok(Self { source, source_geometry, kidney, tumor, tumor_source, surface, structures: Vec::new() })
     }
 
     /// The working grid around the tumor ([`Roi::covering`]): the tumor from its own
@@ -256,6 +309,8 @@ pub struct Timings {
     pub ensemble_s: f64,
     pub distance_fields_s: f64,
     pub growth_s: Vec<(Method, f64)>,
+    /// The structures' risks under every margin.
+    pub structures_s: f64,
 }
 
 /// Registration quality, as reported.
@@ -377,6 +432,42 @@ pub struct EnsembleRun {
     pub noise: NoiseEstimate,
 }
 
+/// A structure's risk under one margin.
+#[derive(Debug, Clone)]
+pub struct StructureResult {
+    pub name: String,
+    pub tolerance: f64,
+    pub method: Method,
+    pub hits: StructureHits,
+}
+
+impl StructureResult {
+    /// The margin that keeps the tumor's α enters the structure more often than tolerated:
+    /// the one-sided 95 % upper bound of its risk exceeds the tolerance.
+    pub fn conflict(&self) -> bool {
+        self.hits.upper_95() > self.tolerance
+    }
+}
+
+/// Every structure of `case` under every margin of `margins` (the displayed tumor ∪ margin
+/// against the structure's voxels; [`crate::margin::structure`]), with the voxels that meet a
+/// structure located where its tolerance is exceeded.
+pub fn structure_results(case: &Case, roi: &Roi, model: &RiskModel, margins: &[GrowResult], criterion: crate::margin::Criterion) -> Vec<StructureResult> {
+    let mut out = Vec::new();
+    for st in &case.structures {
+        let on_roi = crate::volume::resample::resample_covering(&st.mask, &roi.geometry).data;
+        for r in margins {
+            let solid: Vec<u8> = roi.tumor.iter().zip(&r.margin).map(|(&t, &m)| (t != 0 || m != 0) as u8).collect();
+            let mut hits = structure_hits(roi, model, &solid, &on_roi, criterion, false);
+            if hits.upper_95() > st.tolerance {
+                hits = structure_hits(roi, model, &solid, &on_roi, criterion, true);
+            }
+            out.push(StructureResult { name: st.name.clone(), tolerance: st.tolerance, method: r.method, hits });
+        }
+    }
+    out
+}
+
 /// Everything a run produced.
 pub struct PlanResult {
     pub nominal: Nominal,
@@ -385,6 +476,8 @@ pub struct PlanResult {
     pub roi: Roi,
     pub model: RiskModel,
     pub margins: Vec<GrowResult>,
+    /// Every structure under every margin.
+    pub structures: Vec<StructureResult>,
     pub timings: Timings,
 }
 
@@ -652,6 +745,11 @@ impl Plan {
             timings.growth_s.push((m, t.elapsed().as_secs_f64()));
         }
 
+        let t = Instant::now();
+        check_cancelled(progress)?;
+        let structures = structure_results(&self.case, &roi, &model, &margins, self.config.margin.criterion);
+        timings.structures_s = t.elapsed().as_secs_f64();
+
         let c = self.case.tumor_centre();
         let mut rmses: Vec<f64> = ens.members.iter().map(|m| m.rmse_mm).collect();
         rmses.sort_by(f64::total_cmp);
@@ -699,7 +797,7 @@ impl Plan {
             }),
             tool_axis_spread_deg: if self.has_axes() { crate::registration::io::axis_spread_deg(&self.swab_axes) } else { None },
         };
-        Ok(PlanResult { nominal, ensemble: ens, registration, roi, model, margins, timings })
+        Ok(PlanResult { nominal, ensemble: ens, registration, roi, model, margins, structures, timings })
     }
 }
 

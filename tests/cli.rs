@@ -97,6 +97,20 @@ fn demo_prints_the_comparison_and_keeps_the_tolerance() {
         assert!(m["thickness_max_mm"].as_f64().unwrap() >= m["thickness_mean_mm"].as_f64().unwrap());
     }
     assert_eq!(r["registration"]["members"].as_u64(), Some(400));
+    // The built-in phantom's collecting system is scored under both margins, printed, and
+    // written as a segment.
+    assert!(stdout.contains("collecting system (tolerance 0.05): risk"), "{stdout}");
+    let st = r["structures"].as_array().unwrap();
+    assert_eq!(st.iter().map(|s| (s["name"].as_str().unwrap(), s["method"].as_str().unwrap())).collect::<Vec<_>>(), [("collecting system", "variable"), ("collecting system", "uniform")]);
+    for s in st {
+        let (k, n) = (s["hits"].as_u64().unwrap(), s["members"].as_u64().unwrap());
+        assert_eq!(n, 400);
+        assert!(s["risk_upper_95"].as_f64().unwrap() >= k as f64 / n as f64);
+        assert!(s["clearance_mm"].as_f64().unwrap() > 0.0, "the phantom's tumor is clear of its collecting system: {s}");
+        assert_eq!(s["conflict"].as_bool().unwrap(), s["risk_upper_95"].as_f64().unwrap() > 0.05);
+    }
+    let seg = safemargin::volume::seg::Segmentation::load(&out.join("margin.seg.nrrd")).unwrap();
+    assert!(seg.mask(&safemargin::volume::seg::SegmentSelector::parse("collecting system")).unwrap().count() > 1000);
     for f in ["margin.seg.nrrd", "margin.nii.gz", "tumor.stl", "margin.stl", "margin.ply", "ensemble.csv", "iterations.csv", "slices.png", "risk.png"] {
         assert!(out.join(f).metadata().unwrap().len() > 0, "{f}");
     }
@@ -238,6 +252,30 @@ fn real_kidney_with_implanted_tumor_end_to_end() {
     assert_eq!(nii["counts"]["3"].as_u64().unwrap(), margin_voxels);
     // NIfTI affine is RAS: x and y flipped relative to our LPS origin.
     assert!((nii["affine_ras"][0][3].as_f64().unwrap() + ours.geometry().origin().x).abs() < 1e-3);
+
+    // The real kidney's calyces, from their own segmentation on its own grid, as a
+    // structure at risk: scored under both margins, reported and written; the same run as
+    // above otherwise (same seed: the same margins).
+    let calyx = kidney.with_file_name("Calyx_Segmentation.seg.nrrd");
+    let out = tmp().join("real-run-calyces");
+    let stdout = ok(&[
+        "plan", "--segmentation", &c("phantom.seg.nrrd"), "--swab", &c("swab.csv"), "--guess", &c("initial_guess.json"), "--truth", &c("ground_truth.json"),
+        "--out", out.to_str().unwrap(), "--nr", "400", "--alpha", "0.05", "--quiet", "--structure", "calyces:0.01", "--structures-from", calyx.to_str().unwrap(),
+    ]);
+    assert!(stdout.contains("calyces (tolerance 0.01): risk"), "{stdout}");
+    let rc = report(&out);
+    assert_eq!(rc["margins"][0]["margin_voxels"], r["margins"][0]["margin_voxels"]);
+    let st = rc["structures"].as_array().unwrap();
+    assert_eq!(st.len(), 2);
+    assert!(st.iter().all(|s| s["name"] == "calyces" && s["members"] == 400 && s["clearance_mm"].as_f64().is_some()));
+    let names: Vec<String> = safemargin::volume::seg::Segmentation::load(&out.join("margin.seg.nrrd")).unwrap().segments.iter().map(|s| s.name.clone()).collect();
+    assert!(names.iter().any(|n| n == "calyces"), "{names:?}");
+    // A structure the segmentation does not have is refused by name.
+    let bad = fails(&[
+        "plan", "--segmentation", &c("phantom.seg.nrrd"), "--swab", &c("swab.csv"), "--guess", &c("initial_guess.json"),
+        "--out", tmp().join("real-run-bad").to_str().unwrap(), "--nr", "400", "--alpha", "0.05", "--quiet", "--structure", "ureter",
+    ]);
+    assert!(bad.contains("ureter"), "{bad}");
 }
 
 /// A phantom case with one file replaced.

@@ -144,6 +144,8 @@ pub struct RunSummary {
     pub registration: RegistrationSummary,
     pub timings: Timings,
     pub margins: Vec<MarginMetrics>,
+    /// Every structure at risk under every margin.
+    pub structures: Vec<crate::report::StructureMetrics>,
     pub notes: Vec<String>,
     pub files: Vec<String>,
     #[serde(skip)]
@@ -152,17 +154,18 @@ pub struct RunSummary {
 
 fn finish(plan: &Plan, result: PlanResult, out: &Path, overwrite: bool, command: &str) -> Result<RunSummary> {
     let dir = OutputDir::create(out, overwrite)?;
-    let (metrics, files) = write_run(&dir, &plan.case, &result, &plan.config, command)?;
+    let out = write_run(&dir, &plan.case, &result, &plan.config, command)?;
     let out_dir = dir.commit()?;
     Ok(RunSummary {
         out_dir,
         alpha: plan.config.margin.alpha,
-        table: comparison_table(&metrics, plan.config.margin.alpha),
-        notes: crate::report::notes(&result.registration, &plan.config),
+        table: comparison_table(&out.metrics, plan.config.margin.alpha) + &crate::report::structure_table(&out.structures),
+        notes: out.notes,
         registration: result.registration,
         timings: result.timings,
-        margins: metrics,
-        files,
+        margins: out.metrics,
+        structures: out.structures,
+        files: out.files,
     })
 }
 
@@ -174,7 +177,8 @@ fn finish(plan: &Plan, result: PlanResult, out: &Path, overwrite: bool, command:
 pub fn demo(config: Config, case_seed: u64, out: &Path, overwrite: bool, progress: &dyn Progress, command: &str) -> Result<RunSummary> {
     config.validate()?;
     let placement = TumorPlacement::default();
-    let case = Case::phantom(&placement, case_seed, config.surface.smoothing_iterations)?;
+    let mut case = Case::phantom(&placement, case_seed, config.surface.smoothing_iterations)?;
+    case.set_structures(&config.structures, None)?;
     let swab = simulate_swab(&case.surface, &SwabOptions::default(), case_seed)?;
     let plan = Plan { case, swab_robot: swab.points_robot, swab_axes: swab.tool_axes_robot, guess: swab.initial_guess, config, truth: Some(swab.robot_from_image.inverse()) };
     // Validate output location before the expensive part.
@@ -206,7 +210,8 @@ pub fn plan(inputs: &PlanInputs, config: Config, out: &Path, overwrite: bool, pr
     let guess = read_transform(inputs.guess)?;
     let truth = inputs.truth.map(read_transform).transpose()?;
     drop(OutputDir::create(out, overwrite)?);
-    let case = Case::from_files(inputs.segmentation, &inputs.kidney_segment, inputs.tumor_file, &inputs.tumor_segment, inputs.surface_stl, config.surface.smoothing_iterations)?;
+    let mut case = Case::from_files(inputs.segmentation, &inputs.kidney_segment, inputs.tumor_file, &inputs.tumor_segment, inputs.surface_stl, config.surface.smoothing_iterations)?;
+    case.set_structures(&config.structures, Some(inputs.segmentation))?;
     let plan = Plan { case, swab_robot: swab, swab_axes: axes, guess, config, truth };
     let result = plan.run(progress)?;
     finish(&plan, result, out, overwrite, command)
@@ -232,19 +237,20 @@ pub struct PhantomSummary {
     pub exposed_area_mm2: f64,
 }
 
-/// Generate a case: `phantom.seg.nrrd` (kidney, tumor), `swab.csv` (robot mm),
+/// Generate a case: `phantom.seg.nrrd` (kidney, tumor and, for the procedural kidney, its
+/// collecting system), `swab.csv` (robot mm),
 /// `initial_guess.json` and `ground_truth.json` (`image_from_robot`).
 pub fn phantom(inputs: &PhantomInputs, out: &Path, overwrite: bool) -> Result<PhantomSummary> {
-    let (kidney, tumor) = match &inputs.kidney_from {
+    let (kidney, tumor, collecting_system) = match &inputs.kidney_from {
         None => {
             let c = crate::phantom::procedural_kidney(&inputs.placement, inputs.seed)?;
-            (c.kidney, c.tumor)
+            (c.kidney, c.tumor, Some(c.collecting_system))
         }
         Some((path, sel)) => {
             let seg = Segmentation::load(path)?;
             let k = seg.mask(sel)?;
             let (t, _) = crate::phantom::implant_tumor(&k, &inputs.placement, inputs.seed)?;
-            (k, t)
+            (k, t, None)
         }
     };
     crate::pipeline::check_tumor_not_at_edge(&tumor)?;
@@ -256,7 +262,10 @@ pub fn phantom(inputs: &PhantomInputs, out: &Path, overwrite: bool) -> Result<Ph
     write_seg_nrrd(
         &dir.path("phantom.seg.nrrd"),
         &kidney.geometry,
-        &[SegmentOut { name: "kidney", color: [0.85, 0.55, 0.45], mask: &kidney_only }, SegmentOut { name: "tumor", color: [0.9, 0.15, 0.15], mask: &tumor.data }],
+        &[SegmentOut { name: "kidney", color: [0.85, 0.55, 0.45], mask: &kidney_only }, SegmentOut { name: "tumor", color: [0.9, 0.15, 0.15], mask: &tumor.data }]
+            .into_iter()
+            .chain(collecting_system.as_ref().map(|c| SegmentOut { name: crate::pipeline::COLLECTING_SYSTEM, color: [0.95, 0.85, 0.25], mask: &c.data }))
+            .collect::<Vec<_>>(),
     )?;
     write_swab(&dir.path("swab.csv"), &crate::registration::io::Swab::with_axes(swab.points_robot.clone(), &swab.tool_axes_robot))?;
     write_transform(&dir.path("initial_guess.json"), &swab.initial_guess, "image_from_robot")?;

@@ -9,7 +9,7 @@ use std::process::ExitCode;
 
 use clap::{Args, Parser, Subcommand};
 use safemargin::app;
-use safemargin::config::{Config, Methods, Preset};
+use safemargin::config::{Config, Methods, Preset, StructureSpec};
 use safemargin::margin::risk::Criterion;
 use safemargin::margin::NearestRule;
 use safemargin::phantom::{SwabOptions, TumorPlacement, TumorShape, DEFAULT_EXPOSED_DIRECTION};
@@ -34,6 +34,10 @@ enum Command {
         /// Seed of the phantom and its simulated swab (--seed drives the ensemble).
         #[arg(long, default_value_t = 1)]
         case_seed: u64,
+        /// A structure the cut must not enter, SEGMENT[:TOLERANCE] (repeatable; tolerance
+        /// default 0.05). The built-in phantom has `collecting system`, scored by default.
+        #[arg(long = "structure", value_name = "SEGMENT[:TOLERANCE]", value_parser = parse_structure)]
+        structures: Vec<StructureSpec>,
         #[command(flatten)]
         common: Common,
     },
@@ -63,6 +67,14 @@ enum Command {
         /// Ground-truth image_from_robot, when known (simulations): reported, not used.
         #[arg(long)]
         truth: Option<PathBuf>,
+        /// A structure the cut must not enter, SEGMENT[:TOLERANCE] (repeatable; tolerance
+        /// default 0.05): a segment of --segmentation, or of --structures-from.
+        #[arg(long = "structure", value_name = "SEGMENT[:TOLERANCE]", value_parser = parse_structure)]
+        structures: Vec<StructureSpec>,
+        /// The segmentation holding the --structure segments, when not --segmentation (e.g.
+        /// a separate calyx segmentation on its own grid).
+        #[arg(long)]
+        structures_from: Option<PathBuf>,
         /// Output directory (an existing one needs --overwrite and is replaced atomically).
         #[arg(long)]
         out: PathBuf,
@@ -340,6 +352,11 @@ enum RuleArg {
     Mahalanobis,
 }
 
+/// `--structure SEGMENT[:TOLERANCE]`.
+fn parse_structure(s: &str) -> Result<StructureSpec, String> {
+    StructureSpec::parse(s)
+}
+
 /// Options shared by `demo`, `plan`, `validate` and `bench`; each overrides the config file.
 #[derive(Args)]
 struct Common {
@@ -462,9 +479,10 @@ fn print_run(s: &app::RunSummary, json: bool, quiet: bool) -> anyhow::Result<()>
 fn run(cli: Cli) -> anyhow::Result<()> {
     let command_line = std::env::args().collect::<Vec<_>>().join(" ");
     match cli.command {
-        Command::Demo { out, case_seed, common } => {
+        Command::Demo { out, case_seed, structures, common } => {
             init_logging(common.quiet || common.json);
-            let config = common.config()?;
+            let mut config = common.config()?;
+            config.structures.extend(structures);
             let bars = app::progress::Bars::new(common.quiet || common.json);
             let (out, overwrite) = match out {
                 Some(o) => (o, common.overwrite),
@@ -473,9 +491,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let s = app::demo(config, case_seed, &out, overwrite, &bars, &command_line)?;
             print_run(&s, common.json, common.quiet)
         }
-        Command::Plan { segmentation, kidney_segment, tumor_segment, tumor_file, surface, swab, guess, truth, out, common } => {
+        Command::Plan { segmentation, kidney_segment, tumor_segment, tumor_file, surface, swab, guess, truth, structures, structures_from, out, common } => {
             init_logging(common.quiet || common.json);
-            let config = common.config()?;
+            let mut config = common.config()?;
+            config.structures.extend(structures.into_iter().map(|st| StructureSpec { file: structures_from.clone(), ..st }));
             let bars = app::progress::Bars::new(common.quiet || common.json);
             let inputs = app::PlanInputs {
                 segmentation: &segmentation,

@@ -6,6 +6,7 @@ pub mod deform;
 pub mod edt;
 pub mod grow;
 pub mod risk;
+pub mod structure;
 
 #[cfg(test)]
 mod physical_tests;

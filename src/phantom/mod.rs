@@ -64,6 +64,9 @@ pub struct PhantomCase {
     pub kidney: Mask,
     pub tumor: Mask,
     pub tumor_centre: Point3,
+    /// The collecting system (renal pelvis, infundibula, calyces) voxelised from
+    /// [`ProceduralKidney::in_collecting_system`]: a structure at risk for the demo.
+    pub collecting_system: Mask,
     pub kidney_shape: ProceduralKidney,
     pub tumor_shape: AnalyticTumor,
 }
@@ -122,7 +125,40 @@ impl ProceduralKidney {
         let hilum = Vector3::new(u, v - (b - 2.0), w * 1.3);
         hilum.norm() > 15.0
     }
+
+    /// The kidney frame's bent coordinates of `p`: (long axis, medio-lateral after the bean's
+    /// bend, antero-posterior), in which the kidney is about the ellipsoid of `semi_axes`.
+    fn bent(&self, p: &Point3) -> Vector3 {
+        let l = self.inv * (p - self.centre);
+        Vector3::new(l.x, l.y + 0.006 * l.x * l.x - 6.0, l.z)
+    }
+
+    /// Is `p` inside the collecting system: a renal pelvis at the hilum (it leaves the
+    /// kidney through it) and six infundibula 2.5 mm in radius, to the poles and into the
+    /// anterior, posterior and lateral parenchyma, each ending in a calyx 4 mm in radius.
+    /// Made by our code (no data); the same for every seed.
+    pub fn in_collecting_system(&self, p: &Point3) -> bool {
+        let q = self.bent(p);
+        let pelvis = Vector3::new(0.0, 10.0, 0.0);
+        let d = q - pelvis;
+        if (d.x / 11.0).powi(2) + (d.y / 5.0).powi(2) + (d.z / 6.0).powi(2) <= 1.0 {
+            return true;
+        }
+        COLLECTING_SYSTEM_CALYCES.iter().any(|c| {
+            let c = Vector3::from(*c);
+            // The infundibulum: the segment pelvis → calyx, and the calyx's cup.
+            let e = c - pelvis;
+            let t = ((q - pelvis).dot(&e) / e.norm_squared()).clamp(0.0, 1.0);
+            (q - (pelvis + e * t)).norm() <= 2.5 || (q - c).norm() <= 4.0
+        })
+    }
 }
+
+/// The calyces' centres in the kidney's bent frame (long axis, medio-lateral, antero-posterior).
+/// The default tumor (25 mm, 5 mm deep, anterolateral) sits about (0, −16, −12.5) in this
+/// frame: its nearest calyx is 3–4.5 mm from it over case seeds 1–5, as a calyx near a tumor
+/// this deep would be.
+const COLLECTING_SYSTEM_CALYCES: [[f64; 3]; 6] = [[38.0, 0.0, 0.0], [-38.0, 0.0, 0.0], [10.0, -8.0, 10.0], [20.0, -6.0, -9.0], [-20.0, -6.0, -9.0], [0.0, -2.0, 2.0]];
 
 /// Procedurally generated right kidney (≈ 110 × 60 × 45 mm bean with a hilum) on a
 /// CT-like anisotropic grid (0.7 × 0.7 × 1.0 mm, LPS), with a tumor implanted at the
@@ -144,8 +180,10 @@ pub fn procedural_kidney(placement: &TumorPlacement, seed: u64) -> Result<Phanto
             *k = 0;
         }
     }
+    let mut collecting_system = Mask::empty(g.clone());
+    collecting_system.data.par_iter_mut().enumerate().for_each(|(idx, v)| *v = shape.in_collecting_system(&g.world_of(idx)) as u8);
     tumor_mask.geometry = g;
-    Ok(PhantomCase { kidney, tumor: tumor_mask, tumor_centre: tumor.centre, kidney_shape: shape, tumor_shape: tumor })
+    Ok(PhantomCase { kidney, tumor: tumor_mask, tumor_centre: tumor.centre, collecting_system, kidney_shape: shape, tumor_shape: tumor })
 }
 
 /// An implanted tumor as a continuous, star-shaped solid (an ellipsoid or a lobulated

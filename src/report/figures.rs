@@ -54,6 +54,16 @@ pub fn slices_png(path: &Path, vols: &OutputVolumes, centre: &Point3, tumor_radi
                     if at(var, idx) {
                         c = RGBColor(70, 140, 80);
                     }
+                    for (_, st) in &vols.structures {
+                        if at(Some(st), idx) {
+                            c = RGBColor(235, 205, 60);
+                        }
+                    }
+                    for (_, cf) in &vols.conflicts {
+                        if at(Some(cf), idx) {
+                            c = RGBColor(200, 40, 220);
+                        }
+                    }
                     if at(Some(&vols.tumor), idx) {
                         c = RGBColor(210, 50, 50);
                     }
@@ -78,8 +88,13 @@ pub fn slices_png(path: &Path, vols: &OutputVolumes, centre: &Point3, tumor_radi
         }
         if text {
             let style = ("sans-serif", 15).into_font().color(&BLACK);
+            let legend = if vols.structures.is_empty() {
+                "grey: kidney   red: tumor   green fill/outline: variable margin   blue outline: uniform margin"
+            } else {
+                "grey: kidney   red: tumor   green: variable margin   blue outline: uniform   yellow: structure   magenta: conflict"
+            };
             root.draw_text(
-                "grey: kidney   red: tumor   green fill/outline: variable margin   blue outline: uniform margin",
+                legend,
                 &style,
                 (10, h as i32 - 24),
             )

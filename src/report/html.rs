@@ -46,6 +46,8 @@ pub struct PageInputs<'a> {
     pub config: &'a Config,
     pub plan: &'a PlanResult,
     pub metrics: &'a [MarginMetrics],
+    /// Every structure at risk under every margin.
+    pub structures: &'a [crate::report::StructureMetrics],
     pub notes: &'a [String],
     pub tumor_volume_cm3: f64,
     /// PNG figures to inline, with captions.
@@ -143,6 +145,26 @@ pub fn write(path: &Path, p: &PageInputs) -> Result<(), OutputError> {
     h += "</table>\n<p>Definitions: the positive-margin probability is the fraction of ensemble members under which some voxel of the final analysed shell (the cut surface) truly lies inside the tumor. The Mahalanobis distance of a shell voxel is √d², d² = (μ − t)ᵀ Σ⁻¹ (μ − t), with μ and Σ the mean and covariance of the voxel's true position over the ensemble and t the nearest tumor point (rule: ";
     h += &escape(&format!("{:?}", p.config.margin.nearest_rule).to_lowercase());
     h += "); its point risk is 1 − F<sub>χ²₃</sub>(d²). Thickness: per vertex of the margin surface, its distance to the tumor.</p>\n";
+    if !p.structures.is_empty() {
+        h += "<h2 id=\"structures\">Structures at risk</h2>\n<p>The probability that the cut enters a structure: the fraction of ensemble members under which a voxel of the displayed tumor ∪ margin, moved by the member's error, meets a voxel of the structure (the tumor's criterion, with the structure in the tumor's place). A structure conflicts when the one-sided 95 % upper bound exceeds its tolerance: the margin that keeps the tumor's α cannot also keep the structure's, and the voxels where both meet are shown as their own segment in margin.seg.nrrd.</p>\n<table><tr><th>structure</th><th>margin</th><th>tolerance</th><th>risk (members / Nr)</th><th>95 % upper bound</th><th>displayed clearance (mm)</th><th>verdict</th></tr>\n";
+        for m in p.structures {
+            let verdict = if m.conflict { format!("CONFLICT: {} margin voxels ({} cm³) and {} tumor voxels meet it", m.conflict_margin_voxels, f(m.conflict_margin_cm3, 3), m.conflict_tumor_voxels) } else { "within tolerance".to_string() };
+            h += &format!(
+                "<tr><td>{}</td><td>{}</td><td>{}</td><td>{} ({} / {})</td><td>{}</td><td>{}</td><td{}>{}</td></tr>\n",
+                escape(&m.name),
+                m.method,
+                m.tolerance,
+                f(m.risk, 4),
+                m.hits,
+                m.members,
+                f(m.risk_upper_95, 4),
+                m.clearance_mm.map_or("–".to_string(), |c| f(c, 1)),
+                if m.conflict { " class=\"warn\"" } else { "" },
+                escape(&verdict)
+            );
+        }
+        h += "</table>\n";
+    }
     for (path, caption) in &p.figures {
         h += &img(path, caption)?;
         h += "\n";

@@ -43,6 +43,144 @@ pub struct MarginMetrics {
     pub growth_seconds: f64,
 }
 
+/// A structure's risk under one margin, as reported (`report.json`, the terminal).
+#[derive(Debug, Clone, Serialize)]
+pub struct StructureMetrics {
+    pub name: String,
+    pub method: Method,
+    /// The accepted probability of entering it.
+    pub tolerance: f64,
+    /// Members under which the removed tissue meets it, of `members`.
+    pub hits: usize,
+    pub members: usize,
+    pub risk: f64,
+    pub risk_upper_95: f64,
+    /// The upper bound exceeds the tolerance: the margin that keeps the tumor's α enters the
+    /// structure more often than tolerated.
+    pub conflict: bool,
+    /// Smallest displayed distance (mm) between the tumor ∪ margin and the structure
+    /// (voxel centres; `null`: the structure is not on the working grid).
+    pub clearance_mm: Option<f64>,
+    /// Voxels of the displayed tumor ∪ margin that are the structure's.
+    pub displayed_overlap_voxels: usize,
+    /// Members counted as entering because they could carry the cut off the working grid.
+    pub beyond_grid: usize,
+    /// With a conflict, where: margin voxels (and tumor voxels) that meet the structure under
+    /// one of `located_members` members that enter it.
+    pub conflict_margin_voxels: usize,
+    pub conflict_margin_cm3: f64,
+    pub conflict_tumor_voxels: usize,
+    pub located_members: usize,
+}
+
+/// The reported form of every structure result.
+pub fn structure_metrics(roi: &Roi, results: &[crate::pipeline::StructureResult]) -> Vec<StructureMetrics> {
+    results
+        .iter()
+        .map(|r| {
+            let h = &r.hits;
+            let in_tumor = h.voxel_hits.iter().filter(|(v, _)| roi.tumor[*v as usize] != 0).count();
+            let in_margin = h.voxel_hits.len() - in_tumor;
+            StructureMetrics {
+                name: r.name.clone(),
+                method: r.method,
+                tolerance: r.tolerance,
+                hits: h.hits,
+                members: h.members,
+                risk: h.risk(),
+                risk_upper_95: h.upper_95(),
+                conflict: r.conflict(),
+                clearance_mm: h.clearance_mm.is_finite().then_some(h.clearance_mm),
+                displayed_overlap_voxels: h.displayed_overlap,
+                beyond_grid: h.beyond_grid,
+                conflict_margin_voxels: in_margin,
+                conflict_margin_cm3: in_margin as f64 * roi.voxel_volume_mm3() / 1000.0,
+                conflict_tumor_voxels: in_tumor,
+                located_members: h.located,
+            }
+        })
+        .collect()
+}
+
+/// The name of a structure's conflict segment in `margin.seg.nrrd`.
+pub fn conflict_segment_name(structure: &str, method: Method) -> String {
+    format!("{structure} conflict ({})", margin_segment_name(method))
+}
+
+/// What a reader must know about the structures: every conflict, and where.
+pub fn structure_notes(ms: &[StructureMetrics], alpha: f64) -> Vec<String> {
+    let mut n = Vec::new();
+    for m in ms {
+        if m.displayed_overlap_voxels > 0 {
+            n.push(format!(
+                "the displayed {} already contains {} voxels of the {}: the cut as shown enters it",
+                margin_segment_name(m.method),
+                m.displayed_overlap_voxels,
+                m.name
+            ));
+        }
+        if m.conflict && m.hits == 0 {
+            // ln(0.05) / ln(1 − tol): the members an ensemble needs for 0 hits to show the tolerance.
+            let need = ((0.05f64).ln() / (1.0 - m.tolerance).ln()).ceil();
+            n.push(format!(
+                "the {}'s tolerance {} cannot be shown with {} members: none enters it, but the 95 % upper bound of that is {:.5}; an ensemble of at least {need} members could show it",
+                m.name, m.tolerance, m.members, m.risk_upper_95
+            ));
+        } else if m.conflict {
+            n.push(format!(
+                "CONFLICT: the {} keeps the tumor's α = {alpha} but enters the {} with probability {:.4} (95 % upper bound {:.4}) against its tolerance {}; {} margin voxels ({:.3} cm³) and {} tumor voxels meet it under {} of the {} members that enter it (segment '{}' in margin.seg.nrrd). Thinning the margin there would trade tumor left behind for the structure: a surgical decision, not made here.",
+                margin_segment_name(m.method),
+                m.name,
+                m.risk,
+                m.risk_upper_95,
+                m.tolerance,
+                m.conflict_margin_voxels,
+                m.conflict_margin_cm3,
+                m.conflict_tumor_voxels,
+                m.located_members,
+                m.hits,
+                conflict_segment_name(&m.name, m.method)
+            ));
+        }
+        if m.beyond_grid > 0 {
+            n.push(format!(
+                "{} of {} members could move the {} off the working grid, where the {} is not known: counted as entering it (raise grid.roi_padding_mm to score them)",
+                m.beyond_grid,
+                m.members,
+                margin_segment_name(m.method),
+                m.name
+            ));
+        }
+    }
+    n
+}
+
+/// The structures' rows of the terminal summary, in the comparison table's columns (one per
+/// margin).
+pub fn structure_table(ms: &[StructureMetrics]) -> String {
+    let mut s = String::new();
+    let mut names: Vec<&str> = Vec::new();
+    for m in ms {
+        if !names.contains(&m.name.as_str()) {
+            names.push(&m.name);
+        }
+    }
+    for name in names {
+        let rows: Vec<&StructureMetrics> = ms.iter().filter(|m| m.name == name).collect();
+        let line = |s: &mut String, label: String, f: &dyn Fn(&StructureMetrics) -> String| {
+            s.push_str(&format!("{label:<44}"));
+            for m in &rows {
+                s.push_str(&format!("{:>14}", f(m)));
+            }
+            s.push('\n');
+        };
+        line(&mut s, format!("{name} (tolerance {}): risk", rows[0].tolerance), &|m| format!("{:.4}", m.risk));
+        line(&mut s, "  one-sided 95 % upper bound".into(), &|m| format!("{:.4}{}", m.risk_upper_95, if m.conflict { "!" } else { "" }));
+        line(&mut s, "  displayed clearance (mm)".into(), &|m| m.clearance_mm.map_or("–".to_string(), |c| format!("{c:.1}")));
+    }
+    s
+}
+
 /// A margin's thickness by direction from the tumor centre, on cells of `CELL_DEG` × `CELL_DEG`
 /// degrees of longitude (atan2(y, x), LPS) and latitude (towards +z, superior): row-major from
 /// (−180°, −90°), `NaN` where the ray misses the surface.
@@ -153,6 +291,8 @@ pub struct Report<'a> {
     pub registration: &'a RegistrationSummary,
     pub timings: &'a Timings,
     pub margins: &'a [MarginMetrics],
+    /// Every structure at risk under every margin.
+    pub structures: &'a [StructureMetrics],
     pub notes: Vec<String>,
     pub files: Vec<String>,
 }
@@ -337,6 +477,10 @@ pub struct OutputVolumes {
     /// margin, and tumor for the risk.
     pub band: Vec<u8>,
     pub margins: Vec<(Method, Vec<u8>)>,
+    /// The structures at risk as scored (every output voxel their voxels overlap), by name.
+    pub structures: Vec<(String, Vec<u8>)>,
+    /// Where a margin that exceeds a structure's tolerance meets it, by segment name.
+    pub conflicts: Vec<(String, Vec<u8>)>,
 }
 
 /// The segment of `margin.seg.nrrd` that holds the partial-volume band, when there is one: the
@@ -352,7 +496,20 @@ pub fn output_volumes(case: &Case, plan: &PlanResult) -> OutputVolumes {
     let band: Vec<u8> = plan.roi.partial_volume_band().map(u8::from).collect();
     let band = paste(&plan.roi, &band, &g);
     let margins = plan.margins.iter().map(|m| (m.method, paste(&plan.roi, &displayed::margin_voxels(&plan.roi, &m.margin), &g))).collect();
-    OutputVolumes { geometry: g, kidney, tumor, band, margins }
+    let structures = case.structures.iter().map(|st| (st.name.clone(), crate::volume::resample::resample_covering(&st.mask, &g).data)).collect();
+    let conflicts = plan
+        .structures
+        .iter()
+        .filter(|r| r.conflict() && !r.hits.voxel_hits.is_empty())
+        .map(|r| {
+            let mut on_roi = vec![0u8; plan.roi.geometry.len()];
+            for &(v, _) in &r.hits.voxel_hits {
+                on_roi[v as usize] = 1;
+            }
+            (conflict_segment_name(&r.name, r.method), paste(&plan.roi, &on_roi, &g))
+        })
+        .collect();
+    OutputVolumes { geometry: g, kidney, tumor, band, margins, structures, conflicts }
 }
 
 pub fn write_iterations_csv(path: &Path, margins: &[GrowResult]) -> std::result::Result<(), OutputError> {
@@ -374,7 +531,7 @@ fn margin_segment_name(m: Method) -> &'static str {
 
 /// Write every output of a planning run into `dir` (a temporary directory that the caller
 /// commits). Returns the metrics and the file names written.
-pub fn write_run(dir: &OutputDir, case: &Case, plan: &PlanResult, config: &Config, command: &str) -> Result<(Vec<MarginMetrics>, Vec<String>)> {
+pub fn write_run(dir: &OutputDir, case: &Case, plan: &PlanResult, config: &Config, command: &str) -> Result<RunOutputs> {
     let mut files = Vec::new();
     let vols = output_volumes(case, plan);
     // Segmentation for Slicer.
@@ -386,6 +543,14 @@ pub fn write_run(dir: &OutputDir, case: &Case, plan: &PlanResult, config: &Confi
     segs.push(SegmentOut { name: "kidney", color: colours[0], mask: &vols.kidney });
     if vols.band.iter().any(|&b| b != 0) {
         segs.push(SegmentOut { name: BAND_SEGMENT, color: [0.95, 0.6, 0.1], mask: &vols.band });
+    }
+    // The structures as scored, and where a margin that exceeds a structure's tolerance
+    // meets it.
+    for (name, mask) in &vols.structures {
+        segs.push(SegmentOut { name, color: [0.95, 0.85, 0.25], mask });
+    }
+    for (name, mask) in &vols.conflicts {
+        segs.push(SegmentOut { name, color: [0.75, 0.1, 0.85], mask });
     }
     write_seg_nrrd(&dir.path("margin.seg.nrrd"), &vols.geometry, &segs)?;
     files.push("margin.seg.nrrd".into());
@@ -442,6 +607,7 @@ pub fn write_run(dir: &OutputDir, case: &Case, plan: &PlanResult, config: &Confi
     files.push("thickness.png".into());
     files.push("report.json".into());
     files.push("report.html".into());
+    let structures = structure_metrics(&plan.roi, &plan.structures);
     let report = Report {
         tool: "safemargin",
         version: env!("CARGO_PKG_VERSION"),
@@ -460,9 +626,11 @@ pub fn write_run(dir: &OutputDir, case: &Case, plan: &PlanResult, config: &Confi
         registration: &plan.registration,
         timings: &plan.timings,
         margins: &all_metrics,
+        structures: &structures,
         notes: {
             let mut n = notes(&plan.registration, config);
             n.extend(partial_volume_note(case, plan));
+            n.extend(structure_notes(&structures, config.margin.alpha));
             n
         },
         files: files.clone(),
@@ -485,17 +653,29 @@ pub fn write_run(dir: &OutputDir, case: &Case, plan: &PlanResult, config: &Confi
             config,
             plan,
             metrics: &all_metrics,
+            structures: &structures,
             notes: &report.notes,
             tumor_volume_cm3: report.grid.tumor_volume_cm3,
             figures: vec![
-                (&slices, "Axial, coronal and sagittal slices through the tumor: kidney grey, tumor red, variable margin green, uniform margin blue."),
+                (&slices, "Axial, coronal and sagittal slices through the tumor: kidney grey, tumor red, variable margin green, uniform margin blue; structures at risk yellow, where a margin exceeding a structure's tolerance meets it magenta."),
                 (&risk, "Overall positive-margin risk against the growth iteration, with the tolerance α."),
                 (&thickness, "Thickness of each margin around the tumor, by direction from the tumor centre."),
             ],
             calibration: calibration.as_ref(),
         },
     )?;
-    Ok((all_metrics, files))
+    let notes = report.notes.clone();
+    drop(report);
+    Ok(RunOutputs { metrics: all_metrics, structures, notes, files })
+}
+
+/// What [`write_run`] reports back: the margins' and the structures' metrics, the notes, the
+/// files written.
+pub struct RunOutputs {
+    pub metrics: Vec<MarginMetrics>,
+    pub structures: Vec<StructureMetrics>,
+    pub notes: Vec<String>,
+    pub files: Vec<String>,
 }
 
 #[cfg(test)]
