@@ -10,6 +10,9 @@ safemargin:
       surface: ""             # kidney surface STL (image LPS mm); empty: extracted
       initial_guess: ""       # image_from_robot file; empty with the phantom: its guess
       phantom_seed: 1
+      structures: []          # structures the cut must not enter, "SEGMENT[:TOLERANCE]" each;
+                              # empty: the engine config's, or the phantom's collecting system
+      structures_file: ""     # the segmentation holding them; empty: segmentation
     engine_config: ""         # safemargin engine YAML (config/advanced.yaml format)
     risk_tolerance: 0.01      # default alpha of ~/compute_margin
     n_registrations: 25000    # default Nr (risk_tolerance * Nr >= 20)

@@ -81,6 +81,12 @@ pub struct BenchReport {
     pub structures_s: f64,
     #[serde(default)]
     pub structure_scores: usize,
+    /// The swab guidance map (`registration::guidance`) over every vertex of the kidney
+    /// surface, and how many vertices.
+    #[serde(default)]
+    pub guidance_s: f64,
+    #[serde(default)]
+    pub guidance_vertices: usize,
     pub outputs_s: f64,
     pub end_to_end_s: f64,
     pub peak_rss_mib: f64,
@@ -283,6 +289,7 @@ impl BenchReport {
         for m in &r.margins {
             let _ = writeln!(s, "  growth ({:<8})      {:8.2} s  ({} iterations, risk {:.4}, {:.2} cm³)", m.method, m.seconds, m.iterations, m.risk, m.margin_volume_cm3);
         }
+        let _ = writeln!(s, "  swab guidance         {:8.3} s  ({} surface vertices)", r.guidance_s, r.guidance_vertices);
         if r.structure_scores > 0 {
             let _ = writeln!(s, "  structures at risk    {:8.2} s  ({} structure × margin scores)", r.structures_s, r.structure_scores);
         }
@@ -344,6 +351,8 @@ pub fn run(config: Config, real_kidney: Option<(&Path, &str)>, write_outputs: bo
             .collect(),
         structures_s: t.structures_s,
         structure_scores: result.structures.len(),
+        guidance_s: t.guidance_s,
+        guidance_vertices: result.guidance.gain_mm2.len(),
         outputs_s,
         end_to_end_s,
         peak_rss_mib: peak_rss_mib(),

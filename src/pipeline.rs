@@ -311,6 +311,8 @@ pub struct Timings {
     pub growth_s: Vec<(Method, f64)>,
     /// The structures' risks under every margin.
     pub structures_s: f64,
+    /// The swab guidance map over the kidney surface.
+    pub guidance_s: f64,
 }
 
 /// Registration quality, as reported.
@@ -478,7 +480,22 @@ pub struct PlanResult {
     pub margins: Vec<GrowResult>,
     /// Every structure under every margin.
     pub structures: Vec<StructureResult>,
+    /// Where to swab next: for every vertex of the case's surface, how much one more swab point
+    /// there would lower the expected squared registration error at the tumor centre (mm²;
+    /// [`crate::registration::guidance`]); with that error now.
+    pub guidance: Guidance,
     pub timings: Timings,
+}
+
+/// The swab guidance of a run.
+#[derive(Debug, Clone, Default)]
+pub struct Guidance {
+    /// Per vertex of the case's surface (mm²).
+    pub gain_mm2: Vec<f64>,
+    /// The linearised RMS registration error at the tumor centre from the swab as it is (mm).
+    pub error_rms_mm: f64,
+    /// The swab it was computed from, registered (image frame).
+    pub swab_image: Vec<Point3>,
 }
 
 impl PlanResult {
@@ -692,6 +709,14 @@ impl Plan {
         Ok(EnsembleRun { ensemble, grid_calibration, noise })
     }
 
+    /// Where to swab next ([`Guidance`]): the registered swab's point-to-plane information
+    /// against `target`, the gain of one more point at every surface vertex.
+    pub fn guidance(&self, target: &dyn Target, nominal: &Nominal, sigma_mm: f64) -> Result<Guidance> {
+        let swab_image: Vec<Point3> = self.swab_robot.iter().map(|p| nominal.image_from_robot * p).collect();
+        let info = crate::registration::guidance::of_registered_swab(&swab_image, target, &self.case.tumor_centre(), sigma_mm)?;
+        Ok(Guidance { gain_mm2: crate::registration::guidance::surface_gains(&info, &self.case.surface), error_rms_mm: info.error_ms_mm2().sqrt(), swab_image })
+    }
+
     /// The whole pipeline.
     pub fn run(&self, progress: &dyn Progress) -> Result<PlanResult> {
         self.config.validate()?;
@@ -715,6 +740,10 @@ impl Plan {
         let t = Instant::now();
         let EnsembleRun { ensemble: ens, grid_calibration, noise } = self.ensemble(target.as_ref(), &nominal, progress)?;
         timings.ensemble_s = t.elapsed().as_secs_f64();
+
+        let t = Instant::now();
+        let guidance = self.guidance(target.as_ref(), &nominal, noise.used_mm)?;
+        timings.guidance_s = t.elapsed().as_secs_f64();
 
         let t = Instant::now();
         let grid = &self.config.grid;
@@ -797,7 +826,7 @@ impl Plan {
             }),
             tool_axis_spread_deg: if self.has_axes() { crate::registration::io::axis_spread_deg(&self.swab_axes) } else { None },
         };
-        Ok(PlanResult { nominal, ensemble: ens, registration, roi, model, margins, structures, timings })
+        Ok(PlanResult { nominal, ensemble: ens, registration, roi, model, margins, structures, guidance, timings })
     }
 }
 
@@ -854,5 +883,67 @@ mod tests {
         let r = r.unwrap();
         assert_eq!(grown as usize, r.margins[0].log.len());
         assert!(r.margins[0].risk_upper <= 0.05);
+    }
+
+    /// The guidance map against the ICP ensemble: on the demo's swab (half the exposed
+    /// surface), 40 more points where the map says (greedily, each taken into the
+    /// information) shrink the ensemble's error at the tumor more than 40 at random surface
+    /// vertices, each with the same 1 mm noise, seeded; and the map is highest away from the
+    /// patch.
+    #[test]
+    fn points_where_the_guidance_map_says_shrink_the_ensembles_error_more_than_random_ones() {
+        use rand::{Rng, SeedableRng};
+        use rand_distr::{Distribution, Normal};
+        let case = Case::phantom(&TumorPlacement::default(), 1, Config::default().surface.smoothing_iterations).unwrap();
+        let swab = simulate_swab(&case.surface, &SwabOptions::default(), 1).unwrap();
+        let mut config = Config::default();
+        config.ensemble.n_registrations = 400;
+        config.registration.model_check.enabled = false;
+        let truth = swab.robot_from_image;
+        let plan_of = |pts: Vec<Point3>| Plan { case: case.clone(), swab_robot: pts, swab_axes: Vec::new(), guess: swab.initial_guess, config: config.clone(), truth: None };
+        let base = plan_of(swab.points_robot.clone());
+        let (target, _) = base.target().unwrap();
+        let nominal = base.register(target.as_ref()).unwrap();
+        let g = base.guidance(target.as_ref(), &nominal, 1.0).unwrap();
+        let verts = &case.surface.vertices;
+        assert_eq!(g.gain_mm2.len(), verts.len());
+        assert!(g.gain_mm2.iter().all(|x| x.is_finite() && *x >= 0.0));
+        // Highest away from the patch: vertices within 3 mm of a swab point gain less, on
+        // average, than those 30 mm from every one.
+        let tree = kiddo::ImmutableKdTree::<f64, 3>::new_from_slice(&g.swab_image.iter().map(|p| [p.x, p.y, p.z]).collect::<Vec<_>>());
+        let d = |p: &Point3| tree.nearest_one::<kiddo::SquaredEuclidean>(&[p.x, p.y, p.z]).distance.sqrt();
+        let mean = |keep: &dyn Fn(f64) -> bool| {
+            let v: Vec<f64> = verts.iter().zip(&g.gain_mm2).filter(|(p, _)| keep(d(p))).map(|(_, &x)| x).collect();
+            v.iter().sum::<f64>() / v.len().max(1) as f64
+        };
+        let (near, far) = (mean(&|x| x < 3.0), mean(&|x| x > 30.0));
+        assert!(far > 3.0 * near, "gain near the patch {near}, far from it {far}");
+        // 40 points where the map says, and 40 at random vertices, swabbed with 1 mm noise.
+        let normals = case.surface.vertex_normals();
+        let swab_image: Vec<Point3> = g.swab_image.clone();
+        let hint: Vec<Vector3> = swab_image.iter().map(|p| target.closest(p).1).collect();
+        let mut info = crate::registration::guidance::SwabInformation::new(&swab_image, &hint, &case.tumor_centre(), 1.0).unwrap();
+        let mut guided = Vec::new();
+        for _ in 0..40 {
+            let best = (0..verts.len()).max_by(|&a, &b| info.gain_mm2(&verts[a], &normals[a]).total_cmp(&info.gain_mm2(&verts[b], &normals[b]))).unwrap();
+            info.add_point(&verts[best], &normals[best]);
+            guided.push(best);
+        }
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let random: Vec<usize> = (0..40).map(|_| rng.random_range(0..verts.len())).collect();
+        let noise = Normal::new(0.0, 1.0).unwrap();
+        let error_at_tumor = |extra: &[usize], seed: u64| {
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+            let mut pts = swab.points_robot.clone();
+            pts.extend(extra.iter().map(|&i| truth * verts[i] + Vector3::new(noise.sample(&mut rng), noise.sample(&mut rng), noise.sample(&mut rng))));
+            let plan = plan_of(pts);
+            let nominal = plan.register(target.as_ref()).unwrap();
+            let ens = plan.ensemble(target.as_ref(), &nominal, &()).unwrap().ensemble;
+            let c = case.tumor_centre();
+            (ens.members.iter().map(|m| (m.error * c - c).norm_squared()).sum::<f64>() / ens.len() as f64).sqrt()
+        };
+        let (before, with_guided, with_random) = (error_at_tumor(&[], 9), error_at_tumor(&guided, 9), error_at_tumor(&random, 9));
+        eprintln!("ensemble error at the tumor: swab {before:.3} mm, +40 guided {with_guided:.3} mm, +40 random {with_random:.3} mm (linearised now {:.3} mm)", g.error_rms_mm);
+        assert!(with_guided < with_random && with_guided < before, "guided {with_guided}, random {with_random}, before {before}");
     }
 }

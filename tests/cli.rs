@@ -111,7 +111,7 @@ fn demo_prints_the_comparison_and_keeps_the_tolerance() {
     }
     let seg = safemargin::volume::seg::Segmentation::load(&out.join("margin.seg.nrrd")).unwrap();
     assert!(seg.mask(&safemargin::volume::seg::SegmentSelector::parse("collecting system")).unwrap().count() > 1000);
-    for f in ["margin.seg.nrrd", "margin.nii.gz", "tumor.stl", "margin.stl", "margin.ply", "ensemble.csv", "iterations.csv", "slices.png", "risk.png"] {
+    for f in ["margin.seg.nrrd", "margin.nii.gz", "tumor.stl", "margin.stl", "margin.ply", "ensemble.csv", "iterations.csv", "slices.png", "risk.png", "guidance.png"] {
         assert!(out.join(f).metadata().unwrap().len() > 0, "{f}");
     }
     let ens = std::fs::read_to_string(out.join("ensemble.csv")).unwrap();

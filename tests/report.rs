@@ -85,12 +85,12 @@ fn report_html_is_self_contained_and_renders_its_figures_offline_in_chromium() {
     let out = dir.path().join("demo");
     demo(&out, 2);
     let html = std::fs::read_to_string(out.join("report.html")).unwrap();
-    for section in ["Registration quality", "Table II", "margin volume (cm³)", "final positive-margin probability", "Mahalanobis", "kidney tissue in margin", "thickness", "Parameters", "starting offset"] {
+    for section in ["Registration quality", "Table II", "margin volume (cm³)", "final positive-margin probability", "Mahalanobis", "kidney tissue in margin", "thickness", "Parameters", "starting offset", "Structures at risk", "collecting system"] {
         assert!(html.contains(section), "report.html lacks '{section}'");
     }
     // Nothing from the network: every src is an inlined data URI, no links to resources.
-    assert_eq!(html.matches("src=\"").count(), 3, "three inlined figures");
-    assert_eq!(html.matches("src=\"data:image/png;base64,").count(), 3);
+    assert_eq!(html.matches("src=\"").count(), 4, "four inlined figures");
+    assert_eq!(html.matches("src=\"data:image/png;base64,").count(), 4);
     assert!(!html.contains("http://") && !html.contains("https://"), "external reference in report.html");
     assert!(!html.contains("<script"), "no scripts");
 
@@ -100,7 +100,7 @@ fn report_html_is_self_contained_and_renders_its_figures_offline_in_chromium() {
     let st = Command::new("unshare")
         .arg("-n")
         .arg(chromium())
-        .args(["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking", "--disable-component-update", "--disable-sync", "--hide-scrollbars", "--window-size=1300,5200"])
+        .args(["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking", "--disable-component-update", "--disable-sync", "--hide-scrollbars", "--window-size=1300,6400"])
         .arg(format!("--user-data-dir={}", profile.display()))
         .arg(format!("--screenshot={}", shot.display()))
         .arg(format!("file://{}", out.join("report.html").display()))
@@ -108,9 +108,9 @@ fn report_html_is_self_contained_and_renders_its_figures_offline_in_chromium() {
         .expect("run chromium");
     assert!(st.status.success() && shot.exists(), "chromium failed: {}", String::from_utf8_lossy(&st.stderr));
     let rendered = coloured_pixels(&shot);
-    // The three figures hold this many coloured pixels on their own; a page whose images
+    // The four figures hold this many coloured pixels on their own; a page whose images
     // failed to load shows almost none (text and tables are black and grey).
-    let in_figures: usize = ["slices.png", "risk.png", "thickness.png"].iter().map(|f| coloured_pixels(&out.join(f))).sum();
+    let in_figures: usize = ["slices.png", "risk.png", "thickness.png", "guidance.png"].iter().map(|f| coloured_pixels(&out.join(f))).sum();
     eprintln!("coloured pixels: screenshot {rendered}, figures {in_figures}");
     assert!(in_figures > 50_000, "{in_figures}");
     assert!(rendered as f64 > 0.5 * in_figures as f64, "screenshot has {rendered} coloured pixels, the figures {in_figures}");
@@ -128,7 +128,7 @@ fn report_html_is_self_contained_and_renders_its_figures_offline_in_chromium() {
     let st = Command::new("unshare")
         .arg("-n")
         .arg(chromium())
-        .args(["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", "--disable-background-networking", "--disable-component-update", "--disable-sync", "--window-size=1300,5200"])
+        .args(["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", "--disable-background-networking", "--disable-component-update", "--disable-sync", "--window-size=1300,6400"])
         .arg(format!("--user-data-dir={}", dir.path().join("profile2").display()))
         .arg(format!("--screenshot={}", shot2.display()))
         .arg(format!("file://{}", stripped.display()))

@@ -480,6 +480,10 @@ fn a_real_rclpy_graph_on_fastdds_swabs_computes_and_receives_every_output() {
         let m = &r[who]["margin_risk"];
         assert_eq!((m["model_consistent"].as_bool(), m["model_check_p"].as_f64()), (c["model_consistent"].as_bool(), Some(p)), "{who}: {m}");
         assert!(m["model_check"].as_str().unwrap().starts_with("model check:"), "{who}: {m}");
+        // The phantom's collecting system, as a structure at risk, in rclpy's MarginRisk.
+        assert_eq!(m["structure_names"], serde_json::json!(["collecting system"]), "{who}: {m}");
+        let upper = m["structure_risk_uppers"][0].as_f64().unwrap();
+        assert!(upper > 0.0 && upper < 1.0 && m["structure_conflicts"][0].is_boolean(), "{who}: {m}");
     }
     for who in ["early", "late"] {
         let g = &r[who];
@@ -500,6 +504,13 @@ fn a_real_rclpy_graph_on_fastdds_swabs_computes_and_receives_every_output() {
         assert_eq!(ov[0][2], 3, "{who}: the overlay starts with DELETEALL");
         let pts = |ns: &str| ov.iter().find(|x| x[0] == ns).map(|x| x[3].as_u64().unwrap());
         assert_eq!((pts("tumor"), pts("margin")), (Some(tn), Some(n)), "{who}: overlay = the mesh topics");
+        // The phantom's collecting system in the overlay, and where to swab next.
+        assert!(pts("structure: collecting system").is_some_and(|p| p > 0 && p.is_multiple_of(3)), "{who}: {ov:?}");
+        if who == "late" {
+            let gd = &g["swab_guidance"];
+            let gp = gd["points"].as_u64().unwrap_or(0);
+            assert!(gd["type"] == 11 && gp > 3000 && gp.is_multiple_of(3) && gd["colors"].as_u64() == Some(gp) && gd["frame"] == "PSM1_base" && gd["frame_locked"] == true, "{who}: {gd}");
+        }
         let s = &g["status"];
         let sw = &g["swab"];
         assert_eq!(s["state"], "done");

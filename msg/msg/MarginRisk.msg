@@ -18,3 +18,10 @@ float32[] vertex_point_risk
 bool model_consistent          # the model check: the swab is explained by rigid registration + white noise
 float64 model_check_p          # its p-value (calibrated by simulated white-noise swabs); NaN when the check is off
 string model_check             # the verdict in words; when inconsistent: "the risk is not a guarantee"
+# Structures at risk (the case's; the built-in phantom's collecting system), one entry each,
+# under this margin: the probability that the removed tissue meets it.
+string[] structure_names
+float64[] structure_tolerances
+float64[] structure_risks          # fraction of the ensemble under which the cut enters it
+float64[] structure_risk_uppers    # its one-sided 95 % Clopper-Pearson upper bound
+bool[] structure_conflicts         # that bound exceeds the tolerance: a conflict with the tumor's alpha

@@ -16,9 +16,12 @@
 //! milliseconds.
 
 use nalgebra::{SMatrix, SVector};
+use rayon::prelude::*;
 
 use crate::error::RegistrationError;
 use crate::math::{Point3, Vector3};
+use crate::mesh::TriMesh;
+use crate::registration::target::Target;
 
 type M6 = SMatrix<f64, 6, 6>;
 type V6 = SVector<f64, 6>;
@@ -99,6 +102,21 @@ impl SwabInformation {
         let bhj = self.bh * j;
         bhj.norm_squared() / (self.sigma_mm * self.sigma_mm + j.dot(&hj))
     }
+}
+
+/// The swab's information from a registered swab: its points in the image frame, the surface
+/// normal at each one's closest point on `target` (the sign does not matter: the information
+/// has j jᵀ), for the error at `at` under noise `sigma_mm`.
+pub fn of_registered_swab(swab_image: &[Point3], target: &dyn Target, at: &Point3, sigma_mm: f64) -> Result<SwabInformation, RegistrationError> {
+    let normals: Vec<Vector3> = swab_image.iter().map(|p| target.closest(p).1).collect();
+    SwabInformation::new(swab_image, &normals, at, sigma_mm)
+}
+
+/// The guidance map: for every vertex of `surface` (with its vertex normal), the gain (mm²) of
+/// one more swab point there ([`SwabInformation::gain_mm2`]).
+pub fn surface_gains(info: &SwabInformation, surface: &TriMesh) -> Vec<f64> {
+    let normals = surface.vertex_normals();
+    surface.vertices.par_iter().zip(&normals).map(|(q, m)| info.gain_mm2(q, m)).collect()
 }
 
 #[cfg(test)]

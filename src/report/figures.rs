@@ -186,3 +186,102 @@ pub fn thickness_png(path: &Path, maps: &[(Method, crate::report::ThicknessMap)]
     Ok(())
     })
 }
+
+/// Where to swab next: the kidney surface seen from the swabbed side (left) and from the far
+/// side (right), orthographic, each vertex coloured by the gain of one more swab point there
+/// (viridis, 0 to the largest), the swab's points black, the tumor centre a red cross.
+pub fn guidance_png(path: &Path, surface: &crate::mesh::TriMesh, g: &crate::pipeline::Guidance, tumor_centre: &Point3) -> Result<(), OutputError> {
+    let text = fonts_available();
+    let (w, h) = (PANEL * 2 + 40, PANEL + if text { 90 } else { 0 });
+    let n = surface.vertices.len().max(1) as f64;
+    let c = Point3::from(surface.vertices.iter().fold(Vector3::zeros(), |a, p| a + p.coords) / n);
+    let s = Point3::from(g.swab_image.iter().fold(Vector3::zeros(), |a, p| a + p.coords) / g.swab_image.len().max(1) as f64);
+    let view = (s - c).try_normalize(1e-9).unwrap_or_else(Vector3::z);
+    let e1 = Vector3::z().cross(&view).try_normalize(1e-6).unwrap_or_else(|| Vector3::x().cross(&view).normalize());
+    let e2 = view.cross(&e1);
+    let extent = surface.vertices.iter().map(|p| (p - c).norm()).fold(1.0, f64::max) * 1.05;
+    let scale = (PANEL as f64 / 2.0) / extent;
+    let gmax = g.gain_mm2.iter().copied().filter(|x| x.is_finite()).fold(0.0, f64::max).max(1e-12);
+    let colour = |x: f64| ColorMap::<RGBColor, f64>::get_color(&ViridisRGB, (x / gmax).clamp(0.0, 1.0));
+    png_figure(path, (w, h), |root| {
+        let y0 = if text { 30 } else { 0 };
+        for (k, side) in [1.0, -1.0].into_iter().enumerate() {
+            let x0 = 10 + k as i32 * (PANEL as i32 + 20);
+            let v = view * side;
+            // Mirror the horizontal axis from behind, so the two panels read as one turned.
+            let (a, b) = (e1 * side, e2);
+            let at = |p: &Point3| (x0 + (PANEL as f64 / 2.0 + (p - c).dot(&a) * scale) as i32, y0 + (PANEL as f64 / 2.0 - (p - c).dot(&b) * scale) as i32);
+            // Every triangle, rasterised with a depth buffer (the nearest surface wins), its gain
+            // interpolated between its vertices.
+            let n = PANEL as usize;
+            let mut depth = vec![f64::NEG_INFINITY; n * n];
+            let mut gain = vec![f64::NAN; n * n];
+            let proj = |p: &Point3| (n as f64 / 2.0 + (p - c).dot(&a) * scale, n as f64 / 2.0 - (p - c).dot(&b) * scale, (p - c).dot(&v));
+            for t in &surface.triangles {
+                let [i, j, k] = t.map(|x| x as usize);
+                let vals = [i, j, k].map(|x| g.gain_mm2.get(x).copied().unwrap_or(f64::NAN));
+                let [p, q, r] = [i, j, k].map(|x| proj(&surface.vertices[x]));
+                let area = (q.0 - p.0) * (r.1 - p.1) - (q.1 - p.1) * (r.0 - p.0);
+                if area.abs() < 1e-12 || !vals.iter().all(|x| x.is_finite()) {
+                    continue;
+                }
+                let (xl, xh) = (p.0.min(q.0).min(r.0).floor().max(0.0) as usize, (p.0.max(q.0).max(r.0).ceil() as usize).min(n - 1));
+                let (yl, yh) = (p.1.min(q.1).min(r.1).floor().max(0.0) as usize, (p.1.max(q.1).max(r.1).ceil() as usize).min(n - 1));
+                for y in yl..=yh {
+                    for x in xl..=xh {
+                        let (px, py) = (x as f64 + 0.5, y as f64 + 0.5);
+                        let w0 = ((q.0 - px) * (r.1 - py) - (q.1 - py) * (r.0 - px)) / area;
+                        let w1 = ((r.0 - px) * (p.1 - py) - (r.1 - py) * (p.0 - px)) / area;
+                        let w2 = 1.0 - w0 - w1;
+                        if w0 < 0.0 || w1 < 0.0 || w2 < 0.0 {
+                            continue;
+                        }
+                        let z = w0 * p.2 + w1 * q.2 + w2 * r.2;
+                        let cell = y * n + x;
+                        if z > depth[cell] {
+                            depth[cell] = z;
+                            gain[cell] = w0 * vals[0] + w1 * vals[1] + w2 * vals[2];
+                        }
+                    }
+                }
+            }
+            for y in 0..n {
+                for x in 0..n {
+                    let px = gain[y * n + x];
+                    let col = if px.is_finite() { colour(px) } else { RGBColor(20, 20, 24) };
+                    root.draw_pixel((x0 + x as i32, y0 + y as i32), &col).map_err(|e| perr(path, e))?;
+                }
+            }
+            if side > 0.0 {
+                for p in &g.swab_image {
+                    let (x, y) = at(p);
+                    root.draw(&Rectangle::new([(x, y), (x + 1, y + 1)], BLACK.filled())).map_err(|e| perr(path, e))?;
+                }
+            }
+            let (tx, ty) = at(tumor_centre);
+            for d in [(-6, 0, 6, 0), (0, -6, 0, 6)] {
+                root.draw(&PathElement::new(vec![(tx + d.0, ty + d.1), (tx + d.2, ty + d.3)], RGBColor(230, 40, 40).stroke_width(3))).map_err(|e| perr(path, e))?;
+            }
+            if text {
+                let title = if side > 0.0 { "the swabbed side (swab points black)" } else { "the far side" };
+                root.draw(&Text::new(title, (x0, 6), ("sans-serif", 17))).map_err(|e| perr(path, e))?;
+            }
+        }
+        if text {
+            let bw = (w - 260) as i32;
+            let yb = y0 + PANEL as i32 + 14;
+            for i in 0..bw {
+                root.draw(&Rectangle::new([(130 + i, yb), (131 + i, yb + 16)], colour(gmax * i as f64 / bw as f64).filled())).map_err(|e| perr(path, e))?;
+            }
+            root.draw(&Text::new("0", (110, yb), ("sans-serif", 14))).map_err(|e| perr(path, e))?;
+            root.draw(&Text::new(format!("{gmax:.3} mm²"), (136 + bw, yb), ("sans-serif", 14))).map_err(|e| perr(path, e))?;
+            root.draw(&Text::new(
+                format!("how much one more swab point there lowers the expected squared registration error at the tumor (red cross; now {:.2} mm RMS)", g.error_rms_mm),
+                (10, yb + 24),
+                ("sans-serif", 14),
+            ))
+            .map_err(|e| perr(path, e))?;
+        }
+        Ok(())
+    })
+}

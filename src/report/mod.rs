@@ -605,6 +605,10 @@ pub fn write_run(dir: &OutputDir, case: &Case, plan: &PlanResult, config: &Confi
     let maps: Vec<(Method, ThicknessMap)> = kept_surfaces.iter().map(|(m, s)| (*m, ThicknessMap::new(&s.mesh, &tumor_target, &centre))).collect();
     figures::thickness_png(&dir.path("thickness.png"), &maps)?;
     files.push("thickness.png".into());
+    if !plan.guidance.gain_mm2.is_empty() {
+        figures::guidance_png(&dir.path("guidance.png"), &case.surface, &plan.guidance, &centre)?;
+        files.push("guidance.png".into());
+    }
     files.push("report.json".into());
     files.push("report.html".into());
     let structures = structure_metrics(&plan.roi, &plan.structures);
@@ -637,7 +641,7 @@ pub fn write_run(dir: &OutputDir, case: &Case, plan: &PlanResult, config: &Confi
     };
     let json = serde_json::to_string_pretty(&report).map_err(|e| OutputError::Other { path: dir.path("report.json"), msg: e.to_string() })?;
     std::fs::write(dir.path("report.json"), json).map_err(|e| OutputError::io(dir.path("report.json"), e))?;
-    let (slices, risk, thickness) = (dir.path("slices.png"), dir.path("risk.png"), dir.path("thickness.png"));
+    let (slices, risk, thickness, guidance) = (dir.path("slices.png"), dir.path("risk.png"), dir.path("thickness.png"), dir.path("guidance.png"));
     let calibration = match &config.report.calibration {
         Some(p) => {
             let text = std::fs::read_to_string(p).map_err(|e| OutputError::io(p.clone(), e))?;
@@ -660,7 +664,11 @@ pub fn write_run(dir: &OutputDir, case: &Case, plan: &PlanResult, config: &Confi
                 (&slices, "Axial, coronal and sagittal slices through the tumor: kidney grey, tumor red, variable margin green, uniform margin blue; structures at risk yellow, where a margin exceeding a structure's tolerance meets it magenta."),
                 (&risk, "Overall positive-margin risk against the growth iteration, with the tolerance α."),
                 (&thickness, "Thickness of each margin around the tumor, by direction from the tumor centre."),
-            ],
+            ]
+            .into_iter()
+            .map(|(p, c)| (p.as_path(), c))
+            .chain(guidance.exists().then_some((guidance.as_path(), "Where to swab next: the kidney surface from the swabbed side and from the far side, each point coloured by how much one more swab point there would lower the registration error at the tumor (point-to-plane information of the swab; the largest gains are where the swab leaves the pose free).")))
+            .collect(),
             calibration: calibration.as_ref(),
         },
     )?;

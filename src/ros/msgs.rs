@@ -281,6 +281,12 @@ pub struct MarginRisk {
     pub model_check_p: f64,
     /// The verdict in words.
     pub model_check: String,
+    /// The structures at risk under this margin, one entry each.
+    pub structure_names: Vec<String>,
+    pub structure_tolerances: Vec<f64>,
+    pub structure_risks: Vec<f64>,
+    pub structure_risk_uppers: Vec<f64>,
+    pub structure_conflicts: Vec<bool>,
 }
 
 /// `safemargin/msg/Status`.

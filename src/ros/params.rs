@@ -29,11 +29,16 @@ pub struct PlanParams {
     /// Initial guess of image_from_robot (empty with the phantom: the phantom's guess).
     pub initial_guess: String,
     pub phantom_seed: u64,
+    /// Structures the cut must not enter, `SEGMENT[:TOLERANCE]` each (besides the engine
+    /// config's `structures`); empty: the engine config's, or the phantom's collecting system.
+    pub structures: Vec<String>,
+    /// The segmentation holding `structures` (empty: `segmentation`).
+    pub structures_file: String,
 }
 
 impl Default for PlanParams {
     fn default() -> Self {
-        Self { segmentation: String::new(), kidney_segment: "kidney".into(), tumor_segment: "tumor".into(), tumor_file: String::new(), surface: String::new(), initial_guess: String::new(), phantom_seed: 1 }
+        Self { segmentation: String::new(), kidney_segment: "kidney".into(), tumor_segment: "tumor".into(), tumor_file: String::new(), surface: String::new(), initial_guess: String::new(), phantom_seed: 1, structures: Vec::new(), structures_file: String::new() }
     }
 }
 

@@ -147,6 +147,11 @@ class MarginRisk(IdlStruct, typename="safemargin::msg::dds_::MarginRisk_"):
     model_consistent: bool = False
     model_check_p: float64 = 0.0
     model_check: str = ""
+    structure_names: sequence[str] = field(default_factory=list)
+    structure_tolerances: sequence[float64] = field(default_factory=list)
+    structure_risks: sequence[float64] = field(default_factory=list)
+    structure_risk_uppers: sequence[float64] = field(default_factory=list)
+    structure_conflicts: sequence[bool] = field(default_factory=list)
 
 
 @dataclass

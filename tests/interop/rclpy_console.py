@@ -43,7 +43,7 @@ def bag_messages(bag):
     return out
 
 
-TOPICS = [("margin_mesh", Marker), ("tumor_mesh", Marker), ("overlay", MarkerArray), ("margin_risk", MarginRisk), ("status", Status), ("registration", TransformStamped), ("swab", PointCloud2), ("/tf_static", TFMessage)]
+TOPICS = [("margin_mesh", Marker), ("tumor_mesh", Marker), ("overlay", MarkerArray), ("swab_guidance", Marker), ("margin_risk", MarginRisk), ("status", Status), ("registration", TransformStamped), ("swab", PointCloud2), ("/tf_static", TFMessage)]
 # The simulated time the dVRK side publishes on /clock (the node runs with use_sim_time).
 SIM_SEC = 1000
 
@@ -99,12 +99,15 @@ def summary(got, since):
     if "tumor_mesh" in got:
         t, m = got["tumor_mesh"]
         out["tumor_mesh"] = {"after_s": t - since, "points": len(m.points), "frame": m.header.frame_id}
+    if "swab_guidance" in got:
+        t, m = got["swab_guidance"]
+        out["swab_guidance"] = {"after_s": t - since, "type": m.type, "frame": m.header.frame_id, "points": len(m.points), "colors": len(m.colors), "frame_locked": m.frame_locked}
     if "overlay" in got:
         t, a = got["overlay"]
         out["overlay"] = {"after_s": t - since, "markers": [(m.ns, m.type, m.action, len(m.points)) for m in a.markers]}
     if "margin_risk" in got:
         t, r = got["margin_risk"]
-        out["margin_risk"] = {"after_s": t - since, "tolerance": r.tolerance, "overall_risk": r.overall_risk, "overall_risk_upper": r.overall_risk_upper, "n_registrations": r.n_registrations, "method": r.method, "thickness_values": len(r.vertex_thickness_mm), "frame": r.header.frame_id, "model_consistent": r.model_consistent, "model_check_p": r.model_check_p, "model_check": r.model_check}
+        out["margin_risk"] = {"after_s": t - since, "tolerance": r.tolerance, "overall_risk": r.overall_risk, "overall_risk_upper": r.overall_risk_upper, "n_registrations": r.n_registrations, "method": r.method, "thickness_values": len(r.vertex_thickness_mm), "frame": r.header.frame_id, "model_consistent": r.model_consistent, "model_check_p": r.model_check_p, "model_check": r.model_check, "structure_names": list(r.structure_names), "structure_risk_uppers": list(r.structure_risk_uppers), "structure_conflicts": [bool(c) for c in r.structure_conflicts]}
     if "status" in got:
         t, s = got["status"]
         out["status"] = {"after_s": t - since, "state": s.state, "points": s.points, "received": s.received, "dropped": s.dropped}
@@ -296,7 +299,7 @@ def main():
     late = Console("console_late", ns)
     joined = time.monotonic()
     ex.add_node(late)
-    late.wait_for(["margin_mesh", "tumor_mesh", "overlay", "margin_risk", "registration", "swab", "status", "/tf_static"], 60.0)
+    late.wait_for(["margin_mesh", "tumor_mesh", "overlay", "swab_guidance", "margin_risk", "registration", "swab", "status", "/tf_static"], 60.0)
     out["late"] = summary(late.decoded(), joined)
     out.update(action_checks(dvrk, ns, wait))
     print(json.dumps(out), flush=True)

@@ -330,6 +330,7 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
     let pub_margin = latched!(Marker, "~/margin_mesh", "visualization_msgs", "Marker");
     let pub_tumor = latched!(Marker, "~/tumor_mesh", "visualization_msgs", "Marker");
     let pub_overlay = latched!(MarkerArray, "~/overlay", "visualization_msgs", "MarkerArray");
+    let pub_guidance = latched!(Marker, "~/swab_guidance", "visualization_msgs", "Marker");
     let pub_risk = latched!(MarginRisk, "~/margin_risk", "safemargin", "MarginRisk");
     let pub_reg = latched!(TransformStamped, "~/registration", "geometry_msgs", "TransformStamped");
     // RustDDS 0.15 keeps a writer's samples until every matched reader has acknowledged
@@ -339,8 +340,8 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
     // published once a reader is matched; later readers get it from the transient-local
     // history of one.
     let mut held: Option<crate::ros::node::ComputeOutputs> = None;
-    let mut matched = [0usize; 7]; // margin, tumor, overlay, risk, registration, swab, tf_static
-    let latched_topics = ["~/margin_mesh", "~/tumor_mesh", "~/overlay", "~/margin_risk", "~/registration", "~/swab", "/tf_static"].map(r);
+    let mut matched = [0usize; 8]; // margin, tumor, overlay, risk, registration, swab, tf_static, swab guidance
+    let latched_topics = ["~/margin_mesh", "~/tumor_mesh", "~/overlay", "~/margin_risk", "~/registration", "~/swab", "/tf_static", "~/swab_guidance"].map(r);
     // The registration on tf (robot frame → image frame), so that RViz places the meshes.
     let pub_tf = latched!(TFMessage, "/tf_static", "tf2_msgs", "TFMessage");
     let mut last_match_check = Instant::now();
@@ -703,7 +704,7 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
                     tracing::info!("{}", out.response.message);
                     let response = out.response.clone();
                     held = Some(*out);
-                    matched = [usize::MAX; 7]; // publish the new result to every matched reader
+                    matched = [usize::MAX; 8]; // publish the new result to every matched reader
                     last_match_check = Instant::now() - Duration::from_secs(10);
                     (response, GoalStatusEnum::Succeeded)
                 }
@@ -754,7 +755,7 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
                 if node.subscription_count(&tool_topics[0]) == 0 { 0 } else { pub_clearance.get_subscription_count(&node) },
                 if node.subscription_count(&tool_topics[1]) == 0 { 0 } else { pub_tool.get_subscription_count(&node) },
             ];
-            let now: [usize; 7] = [
+            let now: [usize; 8] = [
                 count(0, &|| pub_margin.get_subscription_count(&node)),
                 count(1, &|| pub_tumor.get_subscription_count(&node)),
                 count(2, &|| pub_overlay.get_subscription_count(&node)),
@@ -762,6 +763,7 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
                 count(4, &|| pub_reg.get_subscription_count(&node)),
                 count(5, &|| pub_swab.get_subscription_count(&node)),
                 count(6, &|| pub_tf.get_subscription_count(&node)),
+                count(7, &|| pub_guidance.get_subscription_count(&node)),
             ];
             // A result is published once, when its topic first has a reader; readers that
             // match later get it from the writer's transient-local history (depth 1), which
@@ -793,12 +795,15 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
                 if fresh(2) {
                     let _ = pub_overlay.publish(out.overlay.clone());
                 }
+                if fresh(7) {
+                    let _ = pub_guidance.publish(out.swab_guidance.clone());
+                }
             }
             if fresh(5) {
                 swab_published = usize::MAX;
             }
             // A result not yet sent (its topic has no reader) stays due.
-            let unsent: [bool; 7] = std::array::from_fn(|k| k != 5 && matched[k] == usize::MAX && now[k] == 0);
+            let unsent: [bool; 8] = std::array::from_fn(|k| k != 5 && matched[k] == usize::MAX && now[k] == 0);
             matched = now;
             for (k, _) in unsent.iter().enumerate().filter(|(_, &u)| u) {
                 matched[k] = usize::MAX;

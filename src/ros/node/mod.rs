@@ -22,11 +22,47 @@ use crate::ros::watch::{FrameWatch, Watched};
 use crate::swab::{SwabRecorder, Verdict};
 use crate::volume::seg::SegmentSelector;
 
-/// The plan the node computes against: case, initial guess and engine configuration.
+/// The plan the node computes against: case, initial guess and engine configuration, and
+/// the surfaces of the case's structures at risk (image mm; the overlay shows them).
 pub struct PlanBase {
     pub case: Case,
     pub guess: Iso3,
     pub config: Config,
+    pub structure_meshes: Vec<crate::mesh::TriMesh>,
+    /// The kidney surface simplified for `~/swab_guidance`, with each of its vertices' index in
+    /// the case's surface (whose vertices the guidance map is over).
+    pub guidance_mesh: (crate::mesh::TriMesh, Vec<u32>),
+}
+
+impl PlanBase {
+    fn new(mut case: Case, guess: Iso3, config: Config, specs: &[crate::config::StructureSpec], segmentation: Option<&Path>) -> crate::Result<Self> {
+        case.set_structures(specs, segmentation)?;
+        // Shown, not scored (the risk is the voxels'): simplified to within
+        // STRUCTURE_DISPLAY_ERROR_MM, so the overlay stays light on the wire.
+        let structure_meshes = case.structures.iter().map(|s| crate::mesh::decimate(&crate::mesh::extract_surface(&s.mask, config.surface.smoothing_iterations), STRUCTURE_DISPLAY_ERROR_MM).0).collect();
+        let guidance_mesh = crate::mesh::decimate(&case.surface, GUIDANCE_DISPLAY_ERROR_MM);
+        Ok(PlanBase { case, guess, config, structure_meshes, guidance_mesh })
+    }
+}
+
+/// How far (mm) a structure's overlay mesh may depart from its voxels' smoothed surface.
+pub const STRUCTURE_DISPLAY_ERROR_MM: f64 = 0.25;
+
+/// How far (mm) the kidney surface of `~/swab_guidance` may depart from the registration's:
+/// a colour map over the organ, light on the wire (the phantom's 73 524 triangles become
+/// about 3 700, 3.5 mm edges).
+pub const GUIDANCE_DISPLAY_ERROR_MM: f64 = 0.1;
+
+/// The structures a node scores: the engine config's, then `plan.structures`
+/// (`SEGMENT[:TOLERANCE]`, from `plan.structures_file` when set).
+fn structure_specs(p: &NodeParams, config: &Config, base_dir: Option<&Path>) -> crate::Result<Vec<crate::config::StructureSpec>> {
+    let file = (!p.plan.structures_file.is_empty()).then(|| p.resolve(&p.plan.structures_file, base_dir));
+    let mut specs = config.structures.clone();
+    for (i, s) in p.plan.structures.iter().enumerate() {
+        let spec = crate::config::StructureSpec::parse(s).map_err(|e| crate::error::ConfigError::field(&format!("plan.structures[{i}]"), s, e))?;
+        specs.push(crate::config::StructureSpec { file: file.clone(), ..spec });
+    }
+    Ok(specs)
 }
 
 /// Load the plan named by the parameters (`base_dir` resolves relative paths).
@@ -34,6 +70,7 @@ pub fn load_plan(p: &NodeParams, base_dir: Option<&Path>) -> crate::Result<PlanB
     let config = load_config(Preset::Default, (!p.engine_config.is_empty()).then(|| p.resolve(&p.engine_config, base_dir)).as_deref())?;
     let smoothing = config.surface.smoothing_iterations;
     let pp = &p.plan;
+    let specs = structure_specs(p, &config, base_dir)?;
     if pp.segmentation.is_empty() {
         let case = Case::phantom(&TumorPlacement::default(), pp.phantom_seed, smoothing)?;
         let guess = if pp.initial_guess.is_empty() {
@@ -41,7 +78,7 @@ pub fn load_plan(p: &NodeParams, base_dir: Option<&Path>) -> crate::Result<PlanB
         } else {
             crate::registration::io::read_transform(&p.resolve(&pp.initial_guess, base_dir))?
         };
-        return Ok(PlanBase { case, guess, config });
+        return PlanBase::new(case, guess, config, &specs, None);
     }
     if pp.initial_guess.is_empty() {
         return Err(crate::error::ConfigError::field("plan.initial_guess", "\"\"", "required with a segmentation file").into());
@@ -51,7 +88,7 @@ pub fn load_plan(p: &NodeParams, base_dir: Option<&Path>) -> crate::Result<PlanB
     let surface = (!pp.surface.is_empty()).then(|| p.resolve(&pp.surface, base_dir));
     let case = Case::from_files(&seg, &SegmentSelector::parse(&pp.kidney_segment), tumor_file.as_deref(), &SegmentSelector::parse(&pp.tumor_segment), surface.as_deref(), smoothing)?;
     let guess = crate::registration::io::read_transform(&p.resolve(&pp.initial_guess, base_dir))?;
-    Ok(PlanBase { case, guess, config })
+    PlanBase::new(case, guess, config, &specs, Some(&seg))
 }
 
 /// Everything one computation publishes.
@@ -60,6 +97,9 @@ pub struct ComputeOutputs {
     pub margin_mesh: Marker,
     pub tumor_mesh: Marker,
     pub overlay: MarkerArray,
+    /// Where to swab next: the kidney surface (simplified), each vertex coloured by the gain
+    /// of one more swab point there ([`crate::pipeline::Guidance`]).
+    pub swab_guidance: Marker,
     pub risks: Vec<MarginRisk>,
     pub registration: TransformStamped,
     /// The published margin's cut surface and the tumor (full resolution, image frame) with
@@ -301,7 +341,18 @@ pub fn compute(base: &PlanBase, job: Job, progress: &JobProgress) -> Result<Comp
     let tumor_mesh = marker(convert::triangle_marker(&console.tumor, &robot_from_image, frame, 0, "tumor", 1, ColorRGBA { r: 0.9, g: 0.15, b: 0.15, a: 1.0 }, None));
     let mut clear = Marker { header: convert::header(frame, 0), action: Marker::DELETEALL, ..Default::default() };
     clear.pose.orientation.w = 1.0;
-    let overlay = MarkerArray { markers: vec![clear, tumor_mesh.clone(), margin_mesh.clone(), marker(convert::points_marker(&swab_copy, frame, 0))] };
+    // The structures at risk, each coloured by its risk under the first margin: green when
+    // none of the ensemble enters it, through yellow to red at its tolerance.
+    let first_method = first_metrics.method;
+    let structures: Vec<&crate::pipeline::StructureResult> = result.structures.iter().filter(|r| r.method == first_method).collect();
+    let mut markers = vec![clear, tumor_mesh.clone(), margin_mesh.clone(), marker(convert::points_marker(&swab_copy, frame, 0))];
+    for (i, (r, mesh)) in structures.iter().zip(&base.structure_meshes).enumerate() {
+        let mut c = convert::thickness_colour(r.tolerance - r.hits.upper_95().min(r.tolerance), r.tolerance);
+        c.a = 0.6;
+        markers.push(marker(convert::triangle_marker(mesh, &robot_from_image, frame, 0, &format!("structure: {}", r.name), 10 + i as i32, c, None)));
+    }
+    let overlay = MarkerArray { markers };
+    let swab_guidance = marker(guidance_marker(base, &result.guidance, &robot_from_image, frame));
     let check = result.registration.model_check.as_ref();
     let risks = std::iter::once((first_surface, first_metrics))
         .map(|(s, m)| MarginRisk {
@@ -322,6 +373,11 @@ pub fn compute(base: &PlanBase, job: Job, progress: &JobProgress) -> Result<Comp
             model_consistent: check.is_none_or(|c| c.consistent),
             model_check_p: check.map_or(f64::NAN, |c| c.p_value),
             model_check: check.map_or_else(|| "model check: off".to_string(), |c| c.summary()),
+            structure_names: structures.iter().map(|r| r.name.clone()).collect(),
+            structure_tolerances: structures.iter().map(|r| r.tolerance).collect(),
+            structure_risks: structures.iter().map(|r| r.hits.risk()).collect(),
+            structure_risk_uppers: structures.iter().map(|r| r.hits.upper_95()).collect(),
+            structure_conflicts: structures.iter().map(|r| r.conflict()).collect(),
         })
         .collect();
     Ok(ComputeOutputs {
@@ -336,7 +392,11 @@ pub fn compute(base: &PlanBase, job: Job, progress: &JobProgress) -> Result<Comp
                     result.registration.noise.used_mm,
                     if result.registration.noise.from_residuals { "estimated from the residuals" } else { "configured" }
                 ),
-                &crate::report::notes(&result.registration, &config).into_iter().chain(node_notes).collect::<Vec<_>>(),
+                &crate::report::notes(&result.registration, &config)
+                    .into_iter()
+                    .chain(crate::report::structure_notes(&crate::report::structure_metrics(&result.roi, &result.structures), alpha))
+                    .chain(node_notes)
+                    .collect::<Vec<_>>(),
             ),
             overall_risk: first_metrics.risk,
             overall_risk_upper: first_metrics.risk_upper_95,
@@ -349,11 +409,27 @@ pub fn compute(base: &PlanBase, job: Job, progress: &JobProgress) -> Result<Comp
         margin_mesh,
         tumor_mesh,
         overlay,
+        swab_guidance,
         risks,
         registration: convert::registration_transform(&result.nominal.image_from_robot, frame, image_frame, stamp_ns),
         clearance,
         model_check: check.map(|c| (if c.consistent { DiagnosticStatus::OK } else { DiagnosticStatus::ERROR }, c.summary())),
     })
+}
+
+/// `~/swab_guidance`: the kidney surface, simplified as the structures are, each vertex
+/// coloured by its gain (viridis-like ramp from dark blue, none, to yellow, the largest).
+fn guidance_marker(base: &PlanBase, g: &crate::pipeline::Guidance, robot_from_image: &Iso3, frame: &str) -> Marker {
+    let (mesh, from) = &base.guidance_mesh;
+    let gmax = g.gain_mm2.iter().copied().filter(|x| x.is_finite()).fold(0.0, f64::max).max(1e-12);
+    let colours: Vec<ColorRGBA> = from
+        .iter()
+        .map(|&i| {
+            let u = (g.gain_mm2.get(i as usize).copied().unwrap_or(0.0) / gmax).clamp(0.0, 1.0) as f32;
+            ColorRGBA { r: 0.27 + 0.7 * u * u, g: 0.05 + 0.85 * u, b: 0.33 + 0.4 * u - 0.6 * u * u, a: 1.0 }
+        })
+        .collect();
+    convert::triangle_marker(mesh, robot_from_image, frame, 0, "swab guidance", 2, ColorRGBA { r: 1.0, g: 1.0, b: 1.0, a: 1.0 }, (!mesh.is_empty()).then_some(colours.as_slice()))
 }
 
 /// The last computation, for `/diagnostics`.
@@ -799,7 +875,7 @@ mod tests {
             let mut config = Config::default();
             config.registration.ensemble_grid_mm = grid;
             config.registration.ensemble_grid_calibration = calibration;
-            let base = PlanBase { case: case.clone(), guess: swab.initial_guess, config };
+            let base = PlanBase::new(case.clone(), swab.initial_guess, config, &[], None).unwrap();
             let job = Job { swab_robot: swab.points_robot.clone(), swab_axes: swab.tool_axes_robot.clone(), alpha: 0.1, nr: 200, methods: Methods::Variable, seed: 3, frame: "psm1".into(), image_frame: "image".into(), stamp_ns: 1, notes: vec!["from the node".into()], console_error_mm: crate::displayed::CONSOLE_SIMPLIFY_MM };
             let out = compute(&base, job, &JobProgress::new(0.1, Methods::Variable)).unwrap();
             let m = &out.response.message;
@@ -819,6 +895,14 @@ mod tests {
             assert!(text.starts_with("model check:") && out.risks[0].model_check == text, "{text}");
             assert_eq!((out.response.model_consistent, out.risks[0].model_consistent), (consistent, consistent));
             assert!(out.response.model_check_p > 0.0 && out.response.model_check_p <= 1.0 && out.response.model_check_p == out.risks[0].model_check_p);
+            // The phantom's collecting system: scored in ~/margin_risk, shown in the overlay.
+            let r = &out.risks[0];
+            assert_eq!(r.structure_names, ["collecting system"]);
+            assert_eq!((r.structure_tolerances.len(), r.structure_risks.len(), r.structure_risk_uppers.len(), r.structure_conflicts.len()), (1, 1, 1, 1));
+            assert!(r.structure_risk_uppers[0] >= r.structure_risks[0] && r.structure_conflicts[0] == (r.structure_risk_uppers[0] > r.structure_tolerances[0]));
+            let shown: Vec<&Marker> = out.overlay.markers.iter().filter(|m| m.ns == "structure: collecting system").collect();
+            assert_eq!(shown.len(), 1);
+            assert!(shown[0].points.len() > 300 && shown[0].points.len().is_multiple_of(3));
         }
     }
 
@@ -847,7 +931,7 @@ mod tests {
         let case = Case::phantom(&TumorPlacement::default(), 1, Config::default().surface.smoothing_iterations).unwrap();
         let guess = simulate_swab(&case.surface, &SwabOptions::default(), 1).unwrap().initial_guess;
         let job = |rec: &SwabRecorder| Job { swab_robot: rec.points().to_vec(), swab_axes: rec.tool_axes(), alpha: 0.1, nr: 200, methods: Methods::Variable, seed: 3, frame: "psm1".into(), image_frame: "image".into(), stamp_ns: 1, notes: Vec::new(), console_error_mm: crate::displayed::CONSOLE_SIMPLIFY_MM };
-        let base = PlanBase { case: case.clone(), guess, config: Config::default() };
+        let base = PlanBase::new(case.clone(), guess, Config::default(), &[], None).unwrap();
         for (bag, consistent) in [("phantom_swab", true), ("phantom_swab_deformed", false)] {
             let rec = recorded(bag);
             assert!(rec.points().len() > 500 && rec.tool_axes().len() == rec.points().len(), "{bag}: {} points, {} axes", rec.points().len(), rec.tool_axes().len());
