@@ -25,6 +25,9 @@ for n in names:
     alphas = sorted({c["alpha"] for c in r["calibration"]}, reverse=True)
     for i, a in enumerate(alphas):
         v, u = rows[("variable", a)], rows[("uniform", a)]
+        def num(x):
+            # No planned surgery (every one refused): nothing to measure.
+            return "–" if x is None else f"{x:.2f}"
         def cell(c):
             verdict = c.get("verdict", "")
             return f"{c['positives']}/{c['surgeries']} [{c['ci_low']:.3f}, {c['ci_high']:.3f}] " + (f"**{verdict}**" if verdict == "refuted" else verdict)
@@ -36,8 +39,8 @@ for n in names:
             f"{v.get('n_registrations', r['options']['n_registrations'])}",
             cell(v),
             cell(u),
-            f"{v['mean_volume_cm3']:.2f} / {u['mean_volume_cm3']:.2f}",
-            f"{r['error_ratio_centre']['ratio']:.2f} / {r['error_ratio_boundary']['ratio']:.2f}" if first else "",
-            f"{r['mean_sigma_used_mm']:.2f} ({r['mean_sigma_estimated_mm']:.2f})" if first else "",
+            f"{num(v['mean_volume_cm3'] if v['surgeries'] else None)} / {num(u['mean_volume_cm3'] if u['surgeries'] else None)}",
+            f"{num(r['error_ratio_centre']['ratio'])} / {num(r['error_ratio_boundary']['ratio'])}" if first else "",
+            f"{num(r['mean_sigma_used_mm'] if v['surgeries'] else None)} ({num(r['mean_sigma_estimated_mm'] if v['surgeries'] else None)})" if first else "",
             f"{r.get('refused', 0)}" if first else "",
         ]) + " |")
