@@ -256,7 +256,7 @@ fn real_kidney_with_implanted_tumor_end_to_end() {
     // The real kidney's calyces, from their own segmentation on its own grid, as a
     // structure at risk: scored under both margins, reported and written; the same run as
     // above otherwise (same seed: the same margins).
-    let calyx = kidney.with_file_name("Calyx_Segmentation.seg.nrrd");
+    let Some(calyx) = shared("real_kidney_with_implanted_tumor_end_to_end", "Calyx_Segmentation.seg.nrrd") else { return };
     let out = tmp().join("real-run-calyces");
     let stdout = ok(&[
         "plan", "--segmentation", &c("phantom.seg.nrrd"), "--swab", &c("swab.csv"), "--guess", &c("initial_guess.json"), "--truth", &c("ground_truth.json"),

@@ -100,15 +100,9 @@ pub fn structure_hits(roi: &Roi, model: &RiskModel, solid: &[u8], structure: &[u
         Point3::from(c / k)
     };
     let (centre, _) = roi.bounding_ball();
-    let all = {
-        let mut b = Bricks::new(h, focus);
-        for &v in &solid_voxels {
-            b.insert(g.unlinear(v as usize), v, g.world_of(v as usize), d2[v as usize].sqrt());
-        }
-        b.refresh();
-        b
-    };
-    let bounds = test.displacement_bounds(&centre, all.enclosing_radius(&centre) + test.offset_radius);
+    // A ball around every voxel of the solid (their footprints included).
+    let radius = solid_voxels.iter().map(|&v| (g.world_of(v as usize) - centre).norm()).fold(0.0, f64::max);
+    let bounds = test.displacement_bounds(&centre, radius + test.offset_radius);
     // Only the voxels some member can carry to the structure take part.
     let far = bounds.iter().copied().fold(0.0, f64::max) + slack;
     let near: Vec<u32> = solid_voxels.iter().copied().filter(|&v| d2[v as usize].sqrt() <= far).collect();
