@@ -15,6 +15,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/MarginRisk.msg"
   "msg/Status.msg"
   "msg/ToolClearance.msg"
+  "msg/SwabConvergence.msg"
   "srv/ComputeMargin.srv"
   "action/ComputeMargin.action"
   DEPENDENCIES std_msgs action_msgs

@@ -87,6 +87,11 @@ pub struct BenchReport {
     pub guidance_s: f64,
     #[serde(default)]
     pub guidance_vertices: usize,
+    /// The node's live preview ([`crate::preview`]) of the same swab at Nr
+    /// [`PREVIEW_BENCH_NR`], α [`PREVIEW_BENCH_ALPHA`], after the run: its whole time (plan and
+    /// displayed surface) and its phases.
+    #[serde(default)]
+    pub preview: Option<BenchPreview>,
     pub outputs_s: f64,
     pub end_to_end_s: f64,
     pub peak_rss_mib: f64,
@@ -96,6 +101,52 @@ pub struct BenchReport {
     pub tool_clearance_us_per_sample: f64,
     pub tool_clearance_samples: usize,
     pub machine: Machine,
+}
+
+/// The live preview's settings in the benchmark (the issue's: Nr 2000, α 0.05).
+pub const PREVIEW_BENCH_NR: usize = 2000;
+pub const PREVIEW_BENCH_ALPHA: f64 = 0.05;
+
+#[derive(Debug, Serialize)]
+pub struct BenchPreview {
+    pub n_registrations: usize,
+    pub alpha: f64,
+    /// A preview once the node's earlier previews made what they share
+    /// ([`crate::preview::PreviewCache`]: target, working grid, distance grid, tumor surface).
+    pub total_s: f64,
+    /// The node's first preview (nothing shared yet).
+    pub first_s: f64,
+    pub nominal_registration_s: f64,
+    pub ensemble_s: f64,
+    pub distance_fields_s: f64,
+    pub growth_s: f64,
+    pub guidance_s: f64,
+    pub surface_s: f64,
+    pub mesh_triangles: usize,
+}
+
+/// Time one live preview of `plan`'s swab.
+fn time_preview(plan: &Plan) -> Result<BenchPreview> {
+    let config = crate::preview::preview_config(&plan.config, PREVIEW_BENCH_ALPHA, PREVIEW_BENCH_NR, plan.config.seed)?;
+    // The node's second preview onward: the case's tumor surface made already.
+    let cache = crate::preview::PreviewCache::default();
+    let swab = || crate::preview::SwabSoFar { points: &plan.swab_robot, axes: &plan.swab_axes };
+    let first = crate::preview::run(&plan.case, swab(), plan.guess, &config, &cache, &())?.total_s;
+    let p = crate::preview::run(&plan.case, swab(), plan.guess, &config, &cache, &())?;
+    let t = &p.result.timings;
+    Ok(BenchPreview {
+        n_registrations: PREVIEW_BENCH_NR,
+        alpha: PREVIEW_BENCH_ALPHA,
+        total_s: p.total_s,
+        first_s: first,
+        nominal_registration_s: t.nominal_registration_s + t.target_s,
+        ensemble_s: t.ensemble_s,
+        distance_fields_s: t.distance_fields_s,
+        growth_s: t.growth_s.iter().map(|(_, s)| s).sum(),
+        guidance_s: t.guidance_s,
+        surface_s: p.surface_s,
+        mesh_triangles: p.surface.mesh.triangles.len(),
+    })
 }
 
 /// The benchmark case: the phantom (or a real kidney with an implanted 25 mm tumor) and a
@@ -293,6 +344,13 @@ impl BenchReport {
         if r.structure_scores > 0 {
             let _ = writeln!(s, "  structures at risk    {:8.2} s  ({} structure × margin scores)", r.structures_s, r.structure_scores);
         }
+        if let Some(p) = &r.preview {
+            let _ = writeln!(
+                s,
+                "  live preview          {:8.2} s  (Nr {}, α {}: registration {:.2}, ensemble {:.2}, distance fields {:.2}, growth {:.2}, guidance {:.3}, surface {:.2} s; {} triangles; the first {:.2} s)",
+                p.total_s, p.n_registrations, p.alpha, p.nominal_registration_s, p.ensemble_s, p.distance_fields_s, p.growth_s, p.guidance_s, p.surface_s, p.mesh_triangles, p.first_s
+            );
+        }
         if outputs {
             let _ = writeln!(s, "  outputs               {:8.2} s", r.outputs_s);
         }
@@ -324,6 +382,7 @@ pub fn run(config: Config, real_kidney: Option<(&Path, &str)>, write_outputs: bo
     let outputs_s = t_out.elapsed().as_secs_f64();
     let end_to_end_s = t0.elapsed().as_secs_f64();
     let (tool_clearance_us_per_sample, tool_clearance_samples) = time_clearance(&result, &config)?;
+    let preview = Some(time_preview(&plan)?);
     let t = &result.timings;
     let n = result.ensemble.len();
     Ok(BenchReport {
@@ -353,6 +412,7 @@ pub fn run(config: Config, real_kidney: Option<(&Path, &str)>, write_outputs: bo
         structure_scores: result.structures.len(),
         guidance_s: t.guidance_s,
         guidance_vertices: result.guidance.gain_mm2.len(),
+        preview,
         outputs_s,
         end_to_end_s,
         peak_rss_mib: peak_rss_mib(),

@@ -107,6 +107,21 @@ pub fn console_meshes_within(plan: &PlanResult, surfaces: &Surfaces, config: &Co
     Some(ConsoleMeshes { tumor, margin, deviation_mm: dt.max(dm) })
 }
 
+/// The first margin's surface as the live preview shows it: extracted, simplified within
+/// `bound_mm`, then made to enclose tumor ∪ margin again ([`enclose`], in steps of a tenth
+/// of a voxel rather than a fortieth: a coarse mesh has further to go, and may end up to a
+/// tenth of a voxel further out) and given its per-vertex values (`tumor_target`: the tumor
+/// surface of this ROI, [`tumor_surface`]), without the full-resolution surface a plan's files
+/// need. As with the console meshes, what is shown encloses what was scored.
+pub fn preview_margin(plan: &PlanResult, config: &Config, bound_mm: f64, tumor_target: &MeshTarget) -> Option<MarginSurface> {
+    let result = plan.margins.first()?;
+    let roi = &plan.roi;
+    let region = solid_mask(roi, &result.margin);
+    let (mut mesh, _) = crate::mesh::decimate(&extract_surface(&region, 5), bound_mm);
+    let enclosure = enclose(&mut mesh, &region, roi.spacing_mm / 10.0);
+    Some(with_values(mesh, enclosure, roi, tumor_target, plan, config))
+}
+
 /// The tumor surface (and its closest-point search), and per grown margin its surface
 /// (thickness, point risk), in the order of [`PlanResult::margins`].
 pub struct Surfaces {

@@ -26,6 +26,7 @@ pub mod math;
 pub mod mesh;
 pub mod phantom;
 pub mod pipeline;
+pub mod preview;
 mod plot;
 pub mod registration;
 pub mod report;

@@ -315,6 +315,24 @@ pub struct Timings {
     pub guidance_s: f64,
 }
 
+/// What plans of one case and one configuration (up to the ensemble's size, α, the methods
+/// and the seed) share, made by the first plan that needs it and reused by the next: the
+/// registration target, the working grid (ROI and its distance fields), and the ensemble's
+/// distance grid, rebuilt when a swab's reach leaves it. The node's live previews keep one:
+/// they re-plan a growing swab every hundred points or so.
+#[derive(Default)]
+pub struct RunCache {
+    target: std::sync::OnceLock<(Box<dyn Target + Send + Sync>, usize)>,
+    roi: std::sync::OnceLock<Roi>,
+    grid: std::sync::Mutex<Option<(f64, crate::registration::grid::GridField)>>,
+}
+
+impl RunCache {
+    /// How much further (mm) than a swab's reach a kept distance grid extends, so that the
+    /// next previews' grown swabs still fit in it.
+    pub const GRID_ROOM_MM: f64 = 10.0;
+}
+
 /// Registration quality, as reported.
 #[derive(Debug, Clone, Serialize)]
 pub struct RegistrationSummary {
@@ -589,6 +607,20 @@ impl Plan {
         })
     }
 
+    /// [`Plan::target`], shareable between threads (a [`RunCache`] keeps it).
+    fn target_shared(&self) -> Result<(Box<dyn Target + Send + Sync>, usize)> {
+        let reg = &self.config.registration;
+        Ok(match reg.icp.metric {
+            IcpMetric::PointToPoint => {
+                let keep = reg.target_points.resolve(self.case.surface.vertices.len());
+                let (p, n) = downsample_vertices(&self.case.surface, keep, self.config.seed);
+                let len = p.len();
+                (Box::new(PointTarget::new(p, n)?), len)
+            }
+            IcpMetric::PointToPlane => (Box::new(MeshTarget::new(&self.case.surface)?), self.case.surface.vertices.len()),
+        })
+    }
+
     /// The swab has a tool axis for every point.
     pub fn has_axes(&self) -> bool {
         !self.swab_axes.is_empty() && self.swab_axes.len() == self.swab_robot.len()
@@ -675,14 +707,39 @@ impl Plan {
     /// when the calibration covers Nr; the raw grid when it is 0), returned with its
     /// diagnostics.
     pub fn ensemble(&self, target: &dyn Target, nominal: &Nominal, progress: &dyn Progress) -> Result<EnsembleRun> {
+        self.ensemble_cached(target, nominal, progress, None)
+    }
+
+    /// [`Plan::ensemble`], the distance grid taken from `cache` when it covers this swab's
+    /// reach (else built, with room to spare, and kept there).
+    fn ensemble_cached(&self, target: &dyn Target, nominal: &Nominal, progress: &dyn Progress, cache: Option<&RunCache>) -> Result<EnsembleRun> {
         let swab_image: Vec<Point3> = self.swab_robot.iter().map(|p| nominal.image_from_robot * p).collect();
         let reg = &self.config.registration;
         let (opts, noise) = self.ensemble_options(nominal, &swab_image);
         let (icp, seed) = (&reg.icp, self.config.seed);
         // A calibration that covers every member is the exact ensemble: no grid to build.
+        let t = std::time::Instant::now();
         let grid = match (reg.icp.metric, reg.ensemble_grid_mm) {
             (IcpMetric::PointToPlane, Some(h)) if reg.ensemble_grid_calibration < opts.n_registrations => {
-                Some(crate::registration::grid::GridTarget::around(&self.case.surface, &swab_image, self.ensemble_reach_mm(&swab_image, noise.used_mm), h, target)?)
+                use crate::registration::grid::{reach_box, GridTarget};
+                let reach = self.ensemble_reach_mm(&swab_image, noise.used_mm);
+                match cache {
+                    None => Some(GridTarget::around(&self.case.surface, &swab_image, reach, h, target)?),
+                    Some(c) => {
+                        let (lo, hi) = reach_box(&swab_image, reach);
+                        let mut kept = c.grid.lock().unwrap_or_else(|e| e.into_inner());
+                        match kept.as_ref().filter(|(cell, g)| *cell == h && g.covers(&lo, &hi)) {
+                            Some((_, g)) => Some(GridTarget::from_field(g.clone(), target)),
+                            None => {
+                                // Room for the swab to grow: RunCache::GRID_ROOM_MM more on every side.
+                                let (lo, hi) = reach_box(&swab_image, reach + RunCache::GRID_ROOM_MM);
+                                let g = GridTarget::new(&self.case.surface, lo, hi, h, target)?;
+                                *kept = Some((h, g.field()));
+                                Some(g)
+                            }
+                        }
+                    }
+                }
             }
             _ => None,
         };
@@ -695,11 +752,14 @@ impl Plan {
         };
         let (ensemble, grid_calibration) = match &grid {
             Some(g) => {
+                let built = t.elapsed().as_secs_f64();
                 let raw = ensemble::run(&swab_image, g, &opts, icp, nominal.fit.rmse_mm, seed, true, Some(&tick))?;
+                let gridded = t.elapsed().as_secs_f64();
                 let exact = match calibration {
                     0 => Ensemble::default(),
                     m => ensemble::run(&swab_image, target, &EnsembleOptions { n_registrations: m, ..opts.clone() }, icp, nominal.fit.rmse_mm, seed, true, Some(&tick))?,
                 };
+                tracing::debug!("ensemble: grid built in {built:.3} s ({} cells), {} members on it {:.3} s, {calibration} exact {:.3} s", g.cells(), opts.n_registrations, gridded - built, t.elapsed().as_secs_f64() - gridded);
                 let (e, c) = ensemble::calibrate(&raw, &exact, seed, &self.case.tumor_probe_points());
                 (e, Some(c))
             }
@@ -719,35 +779,64 @@ impl Plan {
 
     /// The whole pipeline.
     pub fn run(&self, progress: &dyn Progress) -> Result<PlanResult> {
+        self.run_cached(progress, None)
+    }
+
+    /// [`Plan::run`], with what plans of this case and configuration share taken from `cache`
+    /// ([`RunCache`]) when given.
+    pub fn run_cached(&self, progress: &dyn Progress, cache: Option<&RunCache>) -> Result<PlanResult> {
         self.config.validate()?;
         let mut timings = Timings::default();
         let t0 = Instant::now();
-        let (target, target_points) = self.target()?;
+        let made;
+        let (target, target_points): (&dyn Target, usize) = match cache {
+            Some(c) => {
+                if c.target.get().is_none() {
+                    let t = self.target_shared()?;
+                    let _ = c.target.set(t);
+                }
+                let (t, n) = c.target.get().ok_or_else(|| MarginError::Invalid("the run cache lost its target".into()))?;
+                (t.as_ref(), *n)
+            }
+            None => {
+                made = self.target()?;
+                (made.0.as_ref(), made.1)
+            }
+        };
         timings.target_s = t0.elapsed().as_secs_f64();
         check_cancelled(progress)?;
 
         let t = Instant::now();
         let starts = self.global_starts()?;
         timings.global_search_s = t.elapsed().as_secs_f64();
-        let nominal = self.register_from(target.as_ref(), &starts)?;
+        let nominal = self.register_from(target, &starts)?;
         timings.nominal_registration_s = t.elapsed().as_secs_f64();
         check_cancelled(progress)?;
         let t = Instant::now();
-        let model_check = self.model_check(target.as_ref(), &nominal)?;
+        let model_check = self.model_check(target, &nominal)?;
         timings.model_check_s = t.elapsed().as_secs_f64();
         check_cancelled(progress)?;
 
         let t = Instant::now();
-        let EnsembleRun { ensemble: ens, grid_calibration, noise } = self.ensemble(target.as_ref(), &nominal, progress)?;
+        let EnsembleRun { ensemble: ens, grid_calibration, noise } = self.ensemble_cached(target, &nominal, progress, cache)?;
         timings.ensemble_s = t.elapsed().as_secs_f64();
 
         let t = Instant::now();
-        let guidance = self.guidance(target.as_ref(), &nominal, noise.used_mm)?;
+        let guidance = self.guidance(target, &nominal, noise.used_mm)?;
         timings.guidance_s = t.elapsed().as_secs_f64();
 
         let t = Instant::now();
         let grid = &self.config.grid;
-        let roi = self.case.roi(grid)?;
+        let roi: Roi = match cache {
+            Some(c) => {
+                if c.roi.get().is_none() {
+                    let r = self.case.roi(grid)?;
+                    let _ = c.roi.set(r);
+                }
+                c.roi.get().ok_or_else(|| MarginError::Invalid("the run cache lost its working grid".into()))?.clone()
+            }
+            None => self.case.roi(grid)?,
+        };
         let model = risk_model_of(&ens, &self.config);
         timings.distance_fields_s = t.elapsed().as_secs_f64();
         check_cancelled(progress)?;
@@ -945,5 +1034,40 @@ mod tests {
         let (before, with_guided, with_random) = (error_at_tumor(&[], 9), error_at_tumor(&guided, 9), error_at_tumor(&random, 9));
         eprintln!("ensemble error at the tumor: swab {before:.3} mm, +40 guided {with_guided:.3} mm, +40 random {with_random:.3} mm (linearised now {:.3} mm)", g.error_rms_mm);
         assert!(with_guided < with_random && with_guided < before, "guided {with_guided}, random {with_random}, before {before}");
+    }
+
+    /// A run cache (the live preview's) serves a growing swab: the second run reuses the
+    /// distance grid the first built with room to spare, and both agree with uncached runs of
+    /// the same swabs (the same target and working grid; the ensemble on a grid of another
+    /// extent) within Monte-Carlo error at the tumor.
+    #[test]
+    fn a_run_cache_serves_a_growing_swab_like_fresh_runs() {
+        let case = Case::phantom(&TumorPlacement::default(), 1, Config::default().surface.smoothing_iterations).unwrap();
+        let swab = simulate_swab(&case.surface, &SwabOptions::default(), 1).unwrap();
+        let mut config = Config::default();
+        config.ensemble.n_registrations = 400;
+        config.registration.ensemble_grid_calibration = 50;
+        config.registration.model_check.enabled = false;
+        config.margin.methods = Methods::Variable;
+        config.margin.alpha = 0.1;
+        let plan_of = |n: usize| Plan { case: case.clone(), swab_robot: swab.points_robot[..n].to_vec(), swab_axes: Vec::new(), guess: swab.initial_guess, config: config.clone(), truth: None };
+        let cache = RunCache::default();
+        let cells = |c: &RunCache| c.grid.lock().unwrap().as_ref().map(|(_, g)| g.cells());
+        let mut kept = None;
+        for n in [450, swab.points_robot.len()] {
+            let cached = plan_of(n).run_cached(&(), Some(&cache)).unwrap();
+            let fresh = plan_of(n).run(&()).unwrap();
+            let (a, b) = (cached.registration.error_rms_at_tumor_mm, fresh.registration.error_rms_at_tumor_mm);
+            assert!((a - b).abs() < 0.1 * b, "{n} points: error at the tumor {a} cached, {b} fresh");
+            assert_eq!(cached.roi.tumor, fresh.roi.tumor);
+            assert_eq!(cached.nominal.image_from_robot, fresh.nominal.image_from_robot, "the same target and registration");
+            let (ra, rb) = (cached.margins[0].risk, fresh.margins[0].risk);
+            assert!(ra <= 0.1 && rb <= 0.1, "{ra} {rb}");
+            match kept {
+                None => kept = cells(&cache),
+                Some(c) => assert_eq!(cells(&cache), Some(c), "the grid kept, not rebuilt"),
+            }
+        }
+        assert!(kept.is_some_and(|c| c > 0));
     }
 }

@@ -25,3 +25,7 @@ float64[] structure_tolerances
 float64[] structure_risks          # fraction of the ensemble under which the cut enters it
 float64[] structure_risk_uppers    # its one-sided 95 % Clopper-Pearson upper bound
 bool[] structure_conflicts         # that bound exceeds the tolerance: a conflict with the tumor's alpha
+# The swab this margin was computed from, and the ensemble's RMS registration error at the
+# tumor centre (mm): on ~/preview/margin_risk, how the margin converges as the swab grows.
+uint32 swab_points
+float64 error_rms_at_tumor_mm

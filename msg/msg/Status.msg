@@ -6,3 +6,5 @@ uint32 dropped                 # samples rejected (stamp 0, NaN, wrong frame, ou
 uint32 received                # kinematics samples received since start, valid or not
 float32 progress               # 0..1 while computing
 string message
+bool preview_running           # a live preview is being computed (it yields to ~/compute_margin)
+uint32 previews                # previews published since the swab began

@@ -40,6 +40,7 @@ pub fn neighbours26() -> [[i64; 3]; 26] {
 /// The isotropic, LPS-aligned working grid around the tumor with everything the growth
 /// needs precomputed: tumor and kidney masks, distance to the tumor and the nearest tumor
 /// voxel of every voxel, and the tumor boundary in a k-d tree.
+#[derive(Clone)]
 pub struct Roi {
     pub geometry: Geometry,
     pub spacing_mm: f64,

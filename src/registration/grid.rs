@@ -236,17 +236,48 @@ fn sweep(tris: &[[Point3; 3]], centre: &(dyn Fn(usize, usize, usize) -> Point3 +
     cell_tri.into_iter().map(AtomicU32::into_inner).collect()
 }
 
-pub struct GridTarget<'a> {
+/// The grid's data, shared (cheaply cloned) between targets with different fallbacks: the
+/// node's live previews reuse one while their swabs stay inside it.
+#[derive(Clone)]
+pub struct GridField {
     origin: Point3,
     h: f64,
     inv_h: f64,
     dims: [usize; 3],
     /// Per node: signed distance to the surface (mm, positive outside) and the outward
     /// unit normal of the distance field, as [d, nx, ny, nz].
-    field: Vec<[f32; 4]>,
+    field: std::sync::Arc<Vec<[f32; 4]>>,
+    n_vertices: usize,
+}
+
+impl GridField {
+    pub fn cells(&self) -> usize {
+        self.field.len()
+    }
+
+    /// The grid spans the box `[lo, hi]`.
+    pub fn covers(&self, lo: &Point3, hi: &Point3) -> bool {
+        (0..3).all(|a| lo[a] >= self.origin[a] && hi[a] <= self.origin[a] + self.h * (self.dims[a] - 1) as f64)
+    }
+}
+
+pub struct GridTarget<'a> {
+    g: GridField,
     /// The exact search, for points outside the grid.
     fallback: &'a dyn Target,
-    n_vertices: usize,
+}
+
+/// The box around `points` grown by `reach_mm` on every side.
+pub fn reach_box(points: &[Point3], reach_mm: f64) -> (Point3, Point3) {
+    let mut lo = Point3::new(f64::MAX, f64::MAX, f64::MAX);
+    let mut hi = Point3::new(f64::MIN, f64::MIN, f64::MIN);
+    for p in points {
+        for a in 0..3 {
+            lo[a] = lo[a].min(p[a] - reach_mm);
+            hi[a] = hi[a].max(p[a] + reach_mm);
+        }
+    }
+    (lo, hi)
 }
 
 impl<'a> GridTarget<'a> {
@@ -290,31 +321,34 @@ impl<'a> GridTarget<'a> {
                 [(sign * d) as f32, n.x as f32, n.y as f32, n.z as f32]
             })
             .collect();
-        Ok(Self { origin: lo, h: h_mm, inv_h: 1.0 / h_mm, dims, field, fallback, n_vertices: mesh.vertices.len() })
+        Ok(Self { g: GridField { origin: lo, h: h_mm, inv_h: 1.0 / h_mm, dims, field: std::sync::Arc::new(field), n_vertices: mesh.vertices.len() }, fallback })
     }
 
     /// Grid covering the swab (image frame) grown by `reach_mm` on every side.
     pub fn around(mesh: &TriMesh, points: &[Point3], reach_mm: f64, h_mm: f64, exact: &'a dyn Target) -> Result<Self, RegistrationError> {
-        let mut lo = Point3::new(f64::MAX, f64::MAX, f64::MAX);
-        let mut hi = Point3::new(f64::MIN, f64::MIN, f64::MIN);
-        for p in points {
-            for a in 0..3 {
-                lo[a] = lo[a].min(p[a] - reach_mm);
-                hi[a] = hi[a].max(p[a] + reach_mm);
-            }
-        }
         if points.is_empty() {
             return Err(RegistrationError::TooFewPoints { got: 0, need: 1 });
         }
+        let (lo, hi) = reach_box(points, reach_mm);
         Self::new(mesh, lo, hi, h_mm, exact)
     }
 
+    /// A grid made already, with `fallback` answering outside it.
+    pub fn from_field(g: GridField, fallback: &'a dyn Target) -> Self {
+        Self { g, fallback }
+    }
+
+    /// The grid's data (shared, not copied).
+    pub fn field(&self) -> GridField {
+        self.g.clone()
+    }
+
     pub fn cells(&self) -> usize {
-        self.field.len()
+        self.g.field.len()
     }
 
     pub fn cell_mm(&self) -> f64 {
-        self.h
+        self.g.h
     }
 }
 
@@ -337,7 +371,7 @@ impl Target for GridTarget<'_> {
         })
     }
     fn size(&self) -> usize {
-        self.n_vertices
+        self.g.n_vertices
     }
 }
 
@@ -347,16 +381,16 @@ impl GridTarget<'_> {
     /// inner loop.
     #[inline(always)]
     fn interpolate(&self, p: &Point3) -> Option<(Point3, Vector3)> {
-        let fx = (p.x - self.origin.x) * self.inv_h;
-        let fy = (p.y - self.origin.y) * self.inv_h;
-        let fz = (p.z - self.origin.z) * self.inv_h;
+        let fx = (p.x - self.g.origin.x) * self.g.inv_h;
+        let fy = (p.y - self.g.origin.y) * self.g.inv_h;
+        let fz = (p.z - self.g.origin.z) * self.g.inv_h;
         if fx >= 0.0 && fy >= 0.0 && fz >= 0.0 {
             // (Through i32: one conversion instruction; an index that large fails the test below.)
             let (i, j, k) = (fx as i32 as usize, fy as i32 as usize, fz as i32 as usize);
-            if i + 1 < self.dims[0] && j + 1 < self.dims[1] && k + 1 < self.dims[2] {
+            if i + 1 < self.g.dims[0] && j + 1 < self.g.dims[1] && k + 1 < self.g.dims[2] {
                 let (u, v, w) = ((fx - i as f64) as f32, (fy - j as f64) as f32, (fz - k as f64) as f32);
-                let nx = self.dims[0];
-                let nxy = nx * self.dims[1];
+                let nx = self.g.dims[0];
+                let nxy = nx * self.g.dims[1];
                 let base = i + nx * j + nxy * k;
                 // f32 throughout (the field is f32; a weight error of 1e-7 is 1e-6 mm at 10 mm
                 // from the surface). A node without a triangle is NaN, and NaN survives any
@@ -364,7 +398,7 @@ impl GridTarget<'_> {
                 let (u1, v1, w1) = (1.0 - u, 1.0 - v, 1.0 - w);
                 // Four lanes [d, nx, ny, nz] at once, summed corner by corner in a fixed order;
                 // one bounds check for the cell's two slices.
-                let (lo, hi) = self.field.get(base..base + nxy + nx + 2).map(|c| c.split_at(nxy))?;
+                let (lo, hi) = self.g.field.get(base..base + nxy + nx + 2).map(|c| c.split_at(nxy))?;
                 let (f, g) = (|o: usize| f32x4::from(lo[o]), |o: usize| f32x4::from(hi[o]));
                 let s = f32x4::splat;
                 let acc = (f(0) * s(u1 * v1 * w1)
@@ -560,21 +594,21 @@ mod tests {
 
     /// The lookup as first written: per-lane scalar sums, per-corner indexing.
     fn scalar_lookup(g: &GridTarget, p: &Point3) -> Option<(Point3, Vector3)> {
-        let f = [(p.x - g.origin.x) * g.inv_h, (p.y - g.origin.y) * g.inv_h, (p.z - g.origin.z) * g.inv_h];
+        let f = [(p.x - g.g.origin.x) * g.g.inv_h, (p.y - g.g.origin.y) * g.g.inv_h, (p.z - g.g.origin.z) * g.g.inv_h];
         if f.iter().any(|&x| x < 0.0) {
             return None;
         }
         let (i, j, k) = (f[0] as usize, f[1] as usize, f[2] as usize);
-        if i + 1 >= g.dims[0] || j + 1 >= g.dims[1] || k + 1 >= g.dims[2] {
+        if i + 1 >= g.g.dims[0] || j + 1 >= g.g.dims[1] || k + 1 >= g.g.dims[2] {
             return None;
         }
         let (u, v, w) = ((f[0] - i as f64) as f32, (f[1] - j as f64) as f32, (f[2] - k as f64) as f32);
-        let (nx, nxy) = (g.dims[0], g.dims[0] * g.dims[1]);
+        let (nx, nxy) = (g.g.dims[0], g.g.dims[0] * g.g.dims[1]);
         let base = i + nx * j + nxy * k;
         let (u1, v1, w1) = (1.0 - u, 1.0 - v, 1.0 - w);
         let mut acc = [0.0f32; 4];
         for (off, wt) in [(0, u1 * v1 * w1), (1, u * v1 * w1), (nx, u1 * v * w1), (nx + 1, u * v * w1), (nxy, u1 * v1 * w), (nxy + 1, u * v1 * w), (nxy + nx, u1 * v * w), (nxy + nx + 1, u * v * w)] {
-            for (a, f) in acc.iter_mut().zip(g.field[base + off]) {
+            for (a, f) in acc.iter_mut().zip(g.g.field[base + off]) {
                 *a += wt * f;
             }
         }

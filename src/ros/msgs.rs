@@ -287,6 +287,21 @@ pub struct MarginRisk {
     pub structure_risks: Vec<f64>,
     pub structure_risk_uppers: Vec<f64>,
     pub structure_conflicts: Vec<bool>,
+    /// The swab the margin was computed from, and the ensemble's RMS error at the tumor.
+    pub swab_points: u32,
+    pub error_rms_at_tumor_mm: f64,
+}
+
+/// `safemargin/msg/SwabConvergence`: one entry per preview since the swab began.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct SwabConvergence {
+    pub header: Header,
+    pub swab_points: Vec<u32>,
+    pub error_rms_at_tumor_mm: Vec<f64>,
+    pub predicted_error_rms_mm: Vec<f64>,
+    pub overall_risk_upper: Vec<f64>,
+    pub margin_volume_cm3: Vec<f64>,
+    pub compute_time_s: Vec<f64>,
 }
 
 /// `safemargin/msg/Status`.
@@ -299,6 +314,8 @@ pub struct Status {
     pub received: u32,
     pub progress: f32,
     pub message: String,
+    pub preview_running: bool,
+    pub previews: u32,
 }
 
 /// `safemargin/msg/ToolClearance`.
@@ -570,6 +587,7 @@ mod tests {
         assert_eq!(serde_fields::<MarginRisk>(), fields(&read("msg/MarginRisk.msg")));
         assert_eq!(serde_fields::<Status>(), fields(&read("msg/Status.msg")));
         assert_eq!(serde_fields::<ToolClearance>(), fields(&read("msg/ToolClearance.msg")));
+        assert_eq!(serde_fields::<SwabConvergence>(), fields(&read("msg/SwabConvergence.msg")));
         let srv = read("srv/ComputeMargin.srv");
         let (req, resp) = srv.split_once("\n---\n").unwrap();
         assert_eq!(serde_fields::<ComputeMarginRequest>(), fields(req));
@@ -581,7 +599,7 @@ mod tests {
         assert_eq!(serde_fields::<ComputeMarginResult>(), fields(parts[1]));
         assert_eq!(serde_fields::<ComputeMarginFeedback>(), fields(parts[2]));
         let cmake = read("CMakeLists.txt");
-        for f in ["msg/MarginRisk.msg", "msg/Status.msg", "msg/ToolClearance.msg", "srv/ComputeMargin.srv", "action/ComputeMargin.action"] {
+        for f in ["msg/MarginRisk.msg", "msg/Status.msg", "msg/ToolClearance.msg", "msg/SwabConvergence.msg", "srv/ComputeMargin.srv", "action/ComputeMargin.action"] {
             assert!(cmake.contains(f), "CMakeLists.txt must generate {f}");
         }
     }

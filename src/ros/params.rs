@@ -93,6 +93,30 @@ pub struct NodeParams {
     /// 3 892 triangles and deviated up to 1.94 mm from the full surface (0.09 mm at 0.05). The
     /// files keep full resolution.
     pub console_mesh_error_mm: f64,
+    /// The live preview while swabbing: a small ensemble on the points so far.
+    pub preview: PreviewParams,
+}
+
+/// The live preview ([`crate::ros::node::compute_preview`]): while the swab is recorded, the
+/// node recomputes a variable margin on the points so far each time `every_points` new points
+/// have arrived (never two computations at once; a `~/compute_margin` request takes
+/// precedence and the preview yields to it at once), and publishes it on `~/preview/…`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PreviewParams {
+    pub enabled: bool,
+    /// Ensemble size Nr of a preview (α·Nr ≥ 20, as for every margin).
+    pub n_registrations: u32,
+    /// The preview's risk tolerance: looser than the plan's, so that a small ensemble allows it.
+    pub alpha: f64,
+    /// New swab points that start the next preview (the first once `min_points` are in).
+    pub every_points: u32,
+}
+
+impl Default for PreviewParams {
+    fn default() -> Self {
+        Self { enabled: true, n_registrations: 2000, alpha: 0.05, every_points: 100 }
+    }
 }
 
 fn text_or_number<'de, D: serde::Deserializer<'de>>(d: D) -> Result<String, D::Error> {
@@ -158,6 +182,7 @@ impl Default for NodeParams {
             publish_base_tf: false,
             base_tf_topic: "auto".into(),
             console_mesh_error_mm: 0.05,
+            preview: PreviewParams::default(),
         }
     }
 }
@@ -498,6 +523,17 @@ impl NodeParams {
         }
         if !(0.01..=1.0).contains(&self.console_mesh_error_mm) {
             return Err(ConfigError::field("console_mesh_error_mm", self.console_mesh_error_mm, "must be in [0.01, 1] mm"));
+        }
+        let pv = &self.preview;
+        if !(pv.alpha > 0.0 && pv.alpha < 1.0) {
+            return Err(ConfigError::field("preview.alpha", pv.alpha, "must be in (0, 1)"));
+        }
+        if pv.n_registrations > 1_000_000 || pv.every_points == 0 {
+            return Err(ConfigError::field("preview", format!("n_registrations {}, every_points {}", pv.n_registrations, pv.every_points), "n_registrations at most 1000000, every_points at least 1"));
+        }
+        if crate::config::check_members_for_alpha(pv.alpha, pv.n_registrations as usize).is_err() {
+            let need = (crate::config::MIN_EXPECTED_POSITIVES / pv.alpha).ceil();
+            return Err(ConfigError::field("preview.n_registrations", pv.n_registrations, format!("preview.alpha·n_registrations must be at least {} (n_registrations ≥ {need} for alpha {})", crate::config::MIN_EXPECTED_POSITIVES, pv.alpha)));
         }
         let w = &self.frame_watch;
         if !(w.tolerance_mm > 0.0 && w.tolerance_deg > 0.0) {

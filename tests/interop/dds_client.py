@@ -152,6 +152,8 @@ class MarginRisk(IdlStruct, typename="safemargin::msg::dds_::MarginRisk_"):
     structure_risks: sequence[float64] = field(default_factory=list)
     structure_risk_uppers: sequence[float64] = field(default_factory=list)
     structure_conflicts: sequence[bool] = field(default_factory=list)
+    swab_points: uint32 = 0
+    error_rms_at_tumor_mm: float64 = 0.0
 
 
 @dataclass

@@ -26,7 +26,7 @@ use crate::ros::watch::Watched;
 macro_rules! impl_message {
     ($($t:ty),*) => { $(impl ros2_client::Message for $t {})* };
 }
-impl_message!(JointState, DiagnosticArray, ToolClearance, PoseStamped, PointStamped, Joy, Marker, MarkerArray, MarginRisk, Status, TransformStamped, TFMessage, Clock, PointCloud2, ComputeMarginRequest, ComputeMarginResponse, ComputeMarginFeedback, TriggerRequest, TriggerResponse);
+impl_message!(JointState, DiagnosticArray, ToolClearance, SwabConvergence, PoseStamped, PointStamped, Joy, Marker, MarkerArray, MarginRisk, Status, TransformStamped, TFMessage, Clock, PointCloud2, ComputeMarginRequest, ComputeMarginResponse, ComputeMarginFeedback, TriggerRequest, TriggerResponse);
 
 pub fn reliable(transient_local: bool, depth: usize) -> QosProfile {
     QosProfile::publisher_default()
@@ -333,6 +333,11 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
     let pub_guidance = latched!(Marker, "~/swab_guidance", "visualization_msgs", "Marker");
     let pub_risk = latched!(MarginRisk, "~/margin_risk", "safemargin", "MarginRisk");
     let pub_reg = latched!(TransformStamped, "~/registration", "geometry_msgs", "TransformStamped");
+    // The live preview while swabbing (preview.*): its margin, its risk, and how the error at
+    // the tumor converges against the swab points.
+    let pub_preview_margin = latched!(Marker, "~/preview/margin_mesh", "visualization_msgs", "Marker");
+    let pub_preview_risk = latched!(MarginRisk, "~/preview/margin_risk", "safemargin", "MarginRisk");
+    let pub_convergence = latched!(SwabConvergence, "~/preview/convergence", "safemargin", "SwabConvergence");
     // RustDDS 0.15 keeps a writer's samples until every matched reader has acknowledged
     // them, and with no reader matched it keeps up to 8192 of them whatever the KeepLast
     // depth (writer.rs, remove_all_acked_changes_but_keep_depth): ~15 MB per computation
@@ -340,8 +345,13 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
     // published once a reader is matched; later readers get it from the transient-local
     // history of one.
     let mut held: Option<crate::ros::node::ComputeOutputs> = None;
-    let mut matched = [0usize; 8]; // margin, tumor, overlay, risk, registration, swab, tf_static, swab guidance
-    let latched_topics = ["~/margin_mesh", "~/tumor_mesh", "~/overlay", "~/margin_risk", "~/registration", "~/swab", "/tf_static", "~/swab_guidance"].map(r);
+    // The newest preview and its convergence, and the newest guidance map (a preview's or
+    // the final computation's, whichever came last).
+    let mut held_preview: Option<(crate::ros::node::PreviewOutputs, SwabConvergence)> = None;
+    let mut guidance: Option<Marker> = None;
+    const LATCHED: usize = 11;
+    let mut matched = [0usize; LATCHED]; // margin, tumor, overlay, risk, registration, swab, tf_static, swab guidance, preview margin, preview risk, convergence
+    let latched_topics = ["~/margin_mesh", "~/tumor_mesh", "~/overlay", "~/margin_risk", "~/registration", "~/swab", "/tf_static", "~/swab_guidance", "~/preview/margin_mesh", "~/preview/margin_risk", "~/preview/convergence"].map(r);
     // The registration on tf (robot frame → image frame), so that RViz places the meshes.
     let pub_tf = latched!(TFMessage, "/tf_static", "tf2_msgs", "TFMessage");
     let mut last_match_check = Instant::now();
@@ -464,7 +474,7 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
     let mut last_status_at = Instant::now() - Duration::from_secs(10);
     let mut publish_status = |core: &NodeCore, last: &mut Option<Status>| {
         let mut s = core.status(clock!());
-        let event = last.as_ref().is_none_or(|l| l.state != s.state || l.message != s.message);
+        let event = last.as_ref().is_none_or(|l| l.state != s.state || l.message != s.message || l.preview_running != s.preview_running || l.previews != s.previews);
         let counters = last.as_ref().is_some_and(|l| l.points != s.points || l.dropped != s.dropped || l.received != s.received || (l.progress - s.progress).abs() > 0.01);
         if event || (counters && last_status_at.elapsed() >= Duration::from_millis(200)) {
             s.header.stamp = Time::from_ns(clock!());
@@ -703,8 +713,9 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
                 JobEnd::Done(out) => {
                     tracing::info!("{}", out.response.message);
                     let response = out.response.clone();
+                    guidance = Some(out.swab_guidance.clone());
                     held = Some(*out);
-                    matched = [usize::MAX; 8]; // publish the new result to every matched reader
+                    matched[..8].fill(usize::MAX); // publish the new result to every matched reader
                     last_match_check = Instant::now() - Duration::from_secs(10);
                     (response, GoalStatusEnum::Succeeded)
                 }
@@ -737,6 +748,17 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
         if statuses_changed {
             let _ = action.send_goal_statuses(goals.status_array());
         }
+        // The live preview: a finished one is published (with the guidance map of its swab),
+        // the next one started when due.
+        if let Some(p) = core.poll_preview(clock!()) {
+            guidance = Some(p.swab_guidance.clone());
+            held_preview = Some((p, core.convergence.clone()));
+            matched[7..].fill(usize::MAX);
+            last_match_check = Instant::now() - Duration::from_secs(10);
+        }
+        if pending_compute.is_none() && core.maybe_start_preview(clock!()) {
+            busy = true;
+        }
         // Feedback of the executing goal at ≤ 5 Hz.
         if let Some(Pending::Goal(goal)) = &pending_compute {
             if last_feedback.elapsed() >= Duration::from_millis(200) {
@@ -755,7 +777,7 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
                 if node.subscription_count(&tool_topics[0]) == 0 { 0 } else { pub_clearance.get_subscription_count(&node) },
                 if node.subscription_count(&tool_topics[1]) == 0 { 0 } else { pub_tool.get_subscription_count(&node) },
             ];
-            let now: [usize; 8] = [
+            let now: [usize; LATCHED] = [
                 count(0, &|| pub_margin.get_subscription_count(&node)),
                 count(1, &|| pub_tumor.get_subscription_count(&node)),
                 count(2, &|| pub_overlay.get_subscription_count(&node)),
@@ -764,6 +786,9 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
                 count(5, &|| pub_swab.get_subscription_count(&node)),
                 count(6, &|| pub_tf.get_subscription_count(&node)),
                 count(7, &|| pub_guidance.get_subscription_count(&node)),
+                count(8, &|| pub_preview_margin.get_subscription_count(&node)),
+                count(9, &|| pub_preview_risk.get_subscription_count(&node)),
+                count(10, &|| pub_convergence.get_subscription_count(&node)),
             ];
             // A result is published once, when its topic first has a reader; readers that
             // match later get it from the writer's transient-local history (depth 1), which
@@ -795,15 +820,29 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
                 if fresh(2) {
                     let _ = pub_overlay.publish(out.overlay.clone());
                 }
-                if fresh(7) {
-                    let _ = pub_guidance.publish(out.swab_guidance.clone());
+            }
+            if fresh(7) {
+                if let Some(g) = &guidance {
+                    let _ = pub_guidance.publish(g.clone());
+                }
+            }
+            if let Some((p, c)) = &held_preview {
+                // The small ones first, as above.
+                if fresh(10) {
+                    let _ = pub_convergence.publish(c.clone());
+                }
+                if fresh(9) {
+                    let _ = pub_preview_risk.publish(p.risk.clone());
+                }
+                if fresh(8) {
+                    let _ = pub_preview_margin.publish(p.margin_mesh.clone());
                 }
             }
             if fresh(5) {
                 swab_published = usize::MAX;
             }
             // A result not yet sent (its topic has no reader) stays due.
-            let unsent: [bool; 8] = std::array::from_fn(|k| k != 5 && matched[k] == usize::MAX && now[k] == 0);
+            let unsent: [bool; LATCHED] = std::array::from_fn(|k| k != 5 && matched[k] == usize::MAX && now[k] == 0);
             matched = now;
             for (k, _) in unsent.iter().enumerate().filter(|(_, &u)| u) {
                 matched[k] = usize::MAX;
@@ -844,7 +883,7 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
             // Timed duties: the latched topics' reader check and the swab cloud (2 Hz) and
             // throttled status (5 Hz) ride on a 100 ms tick; a running computation (its
             // result and progress) on 20 ms; a replay wakes when its next message is due.
-            let mut wait = Duration::from_millis(if pending_compute.is_some() { 20 } else { 100 });
+            let mut wait = Duration::from_millis(if pending_compute.is_some() || core.preview_job.is_some() { 20 } else { 100 });
             if let (Some(m), Some(t0)) = (&replay_next, replay_t0) {
                 wait = wait.min(Duration::from_secs_f64(m.log_time_ns.saturating_sub(t0) as f64 / 1e9 / rate).saturating_sub(started.elapsed()));
             }

@@ -32,6 +32,8 @@ pub struct PlanBase {
     /// The kidney surface simplified for `~/swab_guidance`, with each of its vertices' index in
     /// the case's surface (whose vertices the guidance map is over).
     pub guidance_mesh: (crate::mesh::TriMesh, Vec<u32>),
+    /// What the live previews of this plan share.
+    pub preview_cache: crate::preview::PreviewCache,
 }
 
 impl PlanBase {
@@ -41,7 +43,7 @@ impl PlanBase {
         // STRUCTURE_DISPLAY_ERROR_MM, so the overlay stays light on the wire.
         let structure_meshes = case.structures.iter().map(|s| crate::mesh::decimate(&crate::mesh::extract_surface(&s.mask, config.surface.smoothing_iterations), STRUCTURE_DISPLAY_ERROR_MM).0).collect();
         let guidance_mesh = crate::mesh::decimate(&case.surface, GUIDANCE_DISPLAY_ERROR_MM);
-        Ok(PlanBase { case, guess, config, structure_meshes, guidance_mesh })
+        Ok(PlanBase { case, guess, config, structure_meshes, guidance_mesh, preview_cache: Default::default() })
     }
 }
 
@@ -354,32 +356,7 @@ pub fn compute(base: &PlanBase, job: Job, progress: &JobProgress) -> Result<Comp
     let overlay = MarkerArray { markers };
     let swab_guidance = marker(guidance_marker(base, &result.guidance, &robot_from_image, frame));
     let check = result.registration.model_check.as_ref();
-    let risks = std::iter::once((first_surface, first_metrics))
-        .map(|(s, m)| MarginRisk {
-            header: convert::header(frame, stamp_ns),
-            tolerance: alpha,
-            overall_risk: m.risk,
-            overall_risk_upper: m.risk_upper_95,
-            n_registrations: m.members as u32,
-            method: m.method.to_string(),
-            margin_volume_cm3: m.margin_volume_cm3,
-            kidney_in_margin_cm3: m.kidney_in_margin_cm3,
-            mahalanobis_mean: m.shell_mahalanobis_mean,
-            mahalanobis_std: m.shell_mahalanobis_std,
-            registration_rmse_mm: result.registration.nominal_rmse_mm,
-            compute_time_s: elapsed,
-            vertex_thickness_mm: convert::per_marker_point(&s.mesh, &s.thickness_mm),
-            vertex_point_risk: convert::per_marker_point(&s.mesh, &s.point_risk),
-            model_consistent: check.is_none_or(|c| c.consistent),
-            model_check_p: check.map_or(f64::NAN, |c| c.p_value),
-            model_check: check.map_or_else(|| "model check: off".to_string(), |c| c.summary()),
-            structure_names: structures.iter().map(|r| r.name.clone()).collect(),
-            structure_tolerances: structures.iter().map(|r| r.tolerance).collect(),
-            structure_risks: structures.iter().map(|r| r.hits.risk()).collect(),
-            structure_risk_uppers: structures.iter().map(|r| r.hits.upper_95()).collect(),
-            structure_conflicts: structures.iter().map(|r| r.conflict()).collect(),
-        })
-        .collect();
+    let risks = vec![margin_risk(frame, stamp_ns, alpha, first_surface, first_metrics, &result, &structures, elapsed, swab_copy.len())];
     Ok(ComputeOutputs {
         response: ComputeMarginResponse {
             success: true,
@@ -415,6 +392,94 @@ pub fn compute(base: &PlanBase, job: Job, progress: &JobProgress) -> Result<Comp
         clearance,
         model_check: check.map(|c| (if c.consistent { DiagnosticStatus::OK } else { DiagnosticStatus::ERROR }, c.summary())),
     })
+}
+
+/// `~/margin_risk` (and `~/preview/margin_risk`) of the first margin of `result`: its per-vertex
+/// arrays align with the points of the margin's TRIANGLE_LIST marker.
+#[allow(clippy::too_many_arguments)]
+fn margin_risk(frame: &str, stamp_ns: i64, alpha: f64, s: &crate::displayed::MarginSurface, m: &crate::report::MarginMetrics, result: &crate::pipeline::PlanResult, structures: &[&crate::pipeline::StructureResult], elapsed: f64, swab_points: usize) -> MarginRisk {
+    let check = result.registration.model_check.as_ref();
+    MarginRisk {
+        header: convert::header(frame, stamp_ns),
+        tolerance: alpha,
+        overall_risk: m.risk,
+        overall_risk_upper: m.risk_upper_95,
+        n_registrations: m.members as u32,
+        method: m.method.to_string(),
+        margin_volume_cm3: m.margin_volume_cm3,
+        kidney_in_margin_cm3: m.kidney_in_margin_cm3,
+        mahalanobis_mean: m.shell_mahalanobis_mean,
+        mahalanobis_std: m.shell_mahalanobis_std,
+        registration_rmse_mm: result.registration.nominal_rmse_mm,
+        compute_time_s: elapsed,
+        vertex_thickness_mm: convert::per_marker_point(&s.mesh, &s.thickness_mm),
+        vertex_point_risk: convert::per_marker_point(&s.mesh, &s.point_risk),
+        model_consistent: check.is_none_or(|c| c.consistent),
+        model_check_p: check.map_or(f64::NAN, |c| c.p_value),
+        model_check: check.map_or_else(|| "model check: off".to_string(), |c| c.summary()),
+        structure_names: structures.iter().map(|r| r.name.clone()).collect(),
+        structure_tolerances: structures.iter().map(|r| r.tolerance).collect(),
+        structure_risks: structures.iter().map(|r| r.hits.risk()).collect(),
+        structure_risk_uppers: structures.iter().map(|r| r.hits.upper_95()).collect(),
+        structure_conflicts: structures.iter().map(|r| r.conflict()).collect(),
+        swab_points: swab_points.min(u32::MAX as usize) as u32,
+        error_rms_at_tumor_mm: result.registration.error_rms_at_tumor_mm,
+    }
+}
+
+/// What one preview publishes.
+pub struct PreviewOutputs {
+    /// `~/preview/margin_mesh`: the preview's variable margin, coloured by thickness.
+    pub margin_mesh: Marker,
+    /// `~/preview/margin_risk` (model check off, no structures: the final computation's).
+    pub risk: MarginRisk,
+    /// `~/swab_guidance` from the swab so far.
+    pub swab_guidance: Marker,
+    /// This preview's entry of `~/preview/convergence`: swab points, ensemble error RMS at the
+    /// tumor, its linearised prediction, risk bound, volume, time.
+    pub entry: (u32, f64, f64, f64, f64, f64),
+}
+
+/// One live preview ([`crate::ros::params::PreviewParams`], [`crate::preview`]): the variable
+/// margin at the preview's α and Nr on the swab so far, its mesh and risk for `~/preview/…`,
+/// and the guidance map of that swab. A cancel through `progress` ends it with an error.
+pub fn compute_preview(base: &PlanBase, job: Job, progress: &JobProgress) -> Result<PreviewOutputs, String> {
+    let Job { swab_robot, swab_axes, alpha, nr, seed, frame, stamp_ns, .. } = job;
+    let config = crate::preview::preview_config(&base.config, alpha, nr, seed).map_err(|e| e.to_string())?;
+    let p = crate::preview::run(&base.case, crate::preview::SwabSoFar { points: &swab_robot, axes: &swab_axes }, base.guess, &config, &base.preview_cache, progress).map_err(|e| e.to_string())?;
+    if progress.is_cancelled() {
+        return Err("cancelled".into());
+    }
+    let robot_from_image = p.result.nominal.image_from_robot.inverse();
+    let colours: Vec<ColorRGBA> = p.surface.thickness_mm.iter().map(|&t| convert::thickness_colour(t, 3.0)).collect();
+    let white = ColorRGBA { r: 1.0, g: 1.0, b: 1.0, a: 0.8 };
+    let margin_mesh = Marker { frame_locked: true, ..convert::triangle_marker(&p.surface.mesh, &robot_from_image, &frame, 0, "preview margin", 0, white, Some(&colours)) };
+    let swab_guidance = Marker { frame_locked: true, ..guidance_marker(base, &p.result.guidance, &robot_from_image, &frame) };
+    let n = swab_robot.len();
+    let risk = margin_risk(&frame, stamp_ns, alpha, &p.surface, &p.metrics, &p.result, &[], p.total_s, n);
+    let entry = (n.min(u32::MAX as usize) as u32, p.result.registration.error_rms_at_tumor_mm, p.result.guidance.error_rms_mm, p.metrics.risk_upper_95, p.metrics.margin_volume_cm3, p.total_s);
+    tracing::debug!("preview: plan {:.2} s, surface {:.2} s", p.plan_s, p.surface_s);
+    Ok(PreviewOutputs { margin_mesh, risk, swab_guidance, entry })
+}
+
+/// The threads previews run on: as many as the machine has, at a lower priority (nice 10)
+/// than the node's loop, so that a preview never holds up the kinematics it is computed from.
+fn preview_pool() -> Option<Arc<rayon::ThreadPool>> {
+    rayon::ThreadPoolBuilder::new()
+        .thread_name(|i| format!("preview-{i}"))
+        .start_handler(|_| lower_priority())
+        .build()
+        .map_err(|e| tracing::warn!("no preview thread pool ({e}); previews are off"))
+        .ok()
+        .map(Arc::new)
+}
+
+/// Lower the calling thread's priority (Linux: a thread's nice value is its own).
+fn lower_priority() {
+    #[cfg(target_os = "linux")]
+    if let Err(e) = rustix::process::setpriority_process(None, 10) {
+        tracing::debug!("could not lower a preview thread's priority: {e}");
+    }
 }
 
 /// `~/swab_guidance`: the kidney surface, simplified as the structures are, each vertex
@@ -490,6 +555,18 @@ pub struct NodeCore {
     pub last_compute: Option<LastCompute>,
     /// When the running computation was asked for.
     compute_started_ns: i64,
+    /// The running live preview, its progress (and cancel flag), and the swab points it
+    /// started from.
+    pub preview_job: Option<JoinHandle<Result<PreviewOutputs, String>>>,
+    preview_progress: Arc<JobProgress>,
+    preview_points: usize,
+    /// Previews published since the swab began, and their convergence entries.
+    pub previews: u32,
+    pub convergence: SwabConvergence,
+    /// Bumped when the swab is cleared or split: a preview of the swab before is dropped.
+    swab_epoch: u64,
+    preview_epoch: u64,
+    preview_pool: Option<Arc<rayon::ThreadPool>>,
 }
 
 impl NodeCore {
@@ -541,6 +618,109 @@ impl NodeCore {
             motion_refusal: None,
             last_compute: None,
             compute_started_ns: 0,
+            preview_job: None,
+            preview_progress: Arc::new(JobProgress::new(0.05, Methods::Variable)),
+            preview_points: 0,
+            previews: 0,
+            convergence: SwabConvergence::default(),
+            swab_epoch: 0,
+            preview_epoch: 0,
+            preview_pool: None,
+        }
+    }
+
+    /// The swab began anew (cleared, or split at a frame motion): a running preview is
+    /// stopped and dropped, the convergence starts over.
+    fn new_swab(&mut self) {
+        self.swab_epoch += 1;
+        self.preview_points = 0;
+        self.previews = 0;
+        self.convergence = SwabConvergence::default();
+        if self.preview_job.is_some() {
+            self.preview_progress.cancel();
+        }
+    }
+
+    /// The computation asked of the swab as recorded: its points, tool axes and frames.
+    fn job(&self, alpha: f64, nr: usize, methods: Methods, seed: u64, stamp_ns: i64, notes: Vec<String>) -> Job {
+        let frame = if self.params.frame_id.is_empty() { self.recorder.frame().unwrap_or(&self.last_frame).to_string() } else { self.params.frame_id.clone() };
+        Job {
+            swab_robot: self.recorder.points().to_vec(),
+            swab_axes: self.recorder.tool_axes(),
+            alpha,
+            nr,
+            methods,
+            seed,
+            frame,
+            image_frame: self.params.image_frame.clone(),
+            stamp_ns,
+            notes,
+            console_error_mm: self.params.console_mesh_error_mm,
+        }
+    }
+
+    /// Start a live preview when one is due: previews on, recording, no computation or
+    /// preview running, the swab not refused, at least `min_points` and `preview.every_points`
+    /// points, and `every_points` new ones since the last preview started. True when started.
+    pub fn maybe_start_preview(&mut self, stamp_ns: i64) -> bool {
+        let pv = &self.params.preview;
+        let n = self.recorder.points().len();
+        if !pv.enabled || !self.recorder.is_recording() || self.job.is_some() || self.preview_job.is_some() || self.motion_refusal.is_some() {
+            return false;
+        }
+        if n < self.params.min_points.max(pv.every_points as usize) || n < self.preview_points + pv.every_points as usize {
+            return false;
+        }
+        let Ok(base) = self.plan.clone() else { return false };
+        if self.preview_pool.is_none() {
+            self.preview_pool = preview_pool();
+        }
+        let Some(pool) = self.preview_pool.clone() else {
+            self.params.preview.enabled = false;
+            return false;
+        };
+        let job = self.job(pv.alpha, pv.n_registrations as usize, Methods::Variable, self.params.seed, stamp_ns, Vec::new());
+        let progress = Arc::new(JobProgress::new(pv.alpha, Methods::Variable));
+        self.preview_progress = progress.clone();
+        self.preview_points = n;
+        self.preview_epoch = self.swab_epoch;
+        tracing::debug!("preview from {n} swab points");
+        self.preview_job = Some(std::thread::spawn(move || {
+            lower_priority();
+            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| pool.install(|| compute_preview(&base, job, &progress)))).unwrap_or_else(|_| Err("internal error during the preview".into()))
+        }));
+        true
+    }
+
+    /// The finished preview, if any, with `~/preview/convergence` updated; a cancelled or
+    /// failed one (too few points for a margin, say) is logged and dropped, as is one of a swab
+    /// since cleared or split.
+    pub fn poll_preview(&mut self, stamp_ns: i64) -> Option<PreviewOutputs> {
+        if !self.preview_job.as_ref().is_some_and(|j| j.is_finished()) {
+            return None;
+        }
+        let r = self.preview_job.take()?.join().unwrap_or_else(|_| Err("preview thread failed".into()));
+        match r {
+            Ok(out) if self.preview_epoch == self.swab_epoch && !self.preview_progress.is_cancelled() => {
+                let (n, err, predicted, upper, volume, t) = out.entry;
+                tracing::info!("preview from {n} swab points: error at the tumor {err:.3} mm RMS, risk bound {upper:.4} (alpha {}), {volume:.2} cm³, {t:.2} s", self.params.preview.alpha);
+                self.previews += 1;
+                let c = &mut self.convergence;
+                c.header = convert::header(&out.risk.header.frame_id, stamp_ns);
+                c.swab_points.push(n);
+                c.error_rms_at_tumor_mm.push(err);
+                c.predicted_error_rms_mm.push(predicted);
+                c.overall_risk_upper.push(upper);
+                c.margin_volume_cm3.push(volume);
+                c.compute_time_s.push(t);
+                Some(out)
+            }
+            Ok(_) => None,
+            Err(_) if self.preview_progress.is_cancelled() => None,
+            Err(e) => {
+                tracing::warn!("preview from {} swab points failed: {e}", self.preview_points);
+                None
+            }
         }
     }
 
@@ -579,6 +759,7 @@ impl NodeCore {
         let dropped = self.recorder.dropped;
         self.recorder.clear();
         self.recorder.dropped = dropped;
+        self.new_swab();
         self.splits += 1;
         self.split_points += n as u64;
         self.message = format!("swab split at a frame motion ({what}): the {n} points before it{kept}; recording goes on in a new swab");
@@ -630,6 +811,7 @@ impl NodeCore {
 
     pub fn clear_swab(&mut self) -> TriggerResponse {
         self.recorder.clear();
+        self.new_swab();
         self.motion_refusal = None;
         if let Some(w) = self.watch.as_mut() {
             w.restart();
@@ -658,23 +840,27 @@ impl NodeCore {
         if n < self.params.min_points {
             return Err(refuse(format!("too few swab points: {n} (need at least {})", self.params.min_points)));
         }
-        let swab_robot = self.recorder.points().to_vec();
-        let swab_axes = self.recorder.tool_axes();
-        let frame = if self.params.frame_id.is_empty() { self.recorder.frame().unwrap_or(&self.last_frame).to_string() } else { self.params.frame_id.clone() };
-        let image_frame = self.params.image_frame.clone();
-        let progress = Arc::new(JobProgress::new(alpha, methods));
-        self.progress = progress.clone();
-        self.state = "computing";
-        self.compute_started_ns = stamp_ns;
-        let notes = if self.splits > 0 {
+        let mut notes = if self.splits > 0 {
             vec![format!("the swab was split at a frame motion ({} time(s)); this computation uses the {n} points since the last split ({} earlier points kept in their journals)", self.splits, self.split_points)]
         } else {
             Vec::new()
         };
+        // The final computation takes precedence: a running preview yields at once (it stops
+        // at its next ensemble batch or growth iteration, on its own thread, and is dropped).
+        if self.preview_job.is_some() && !self.preview_progress.is_cancelled() {
+            self.preview_progress.cancel();
+            let m = format!("the live preview from {} swab points yielded to this computation", self.preview_points);
+            tracing::info!("{m}");
+            notes.push(m);
+        }
+        let job = self.job(alpha, nr, methods, seed, stamp_ns, notes);
+        let progress = Arc::new(JobProgress::new(alpha, methods));
+        self.progress = progress.clone();
+        self.state = "computing";
+        self.compute_started_ns = stamp_ns;
         tracing::info!("computing ({methods:?}) from {n} swab points, Nr {nr}, alpha {alpha}");
-        let console_error_mm = self.params.console_mesh_error_mm;
         self.job = Some(std::thread::spawn(move || {
-            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| compute(&base, Job { swab_robot, swab_axes, alpha, nr, methods, seed, frame, image_frame, stamp_ns, notes, console_error_mm }, &progress)))
+            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| compute(&base, job, &progress)))
                 .unwrap_or_else(|_| Err("internal error during the computation".into()))
         }));
         Ok(())
@@ -831,6 +1017,8 @@ impl NodeCore {
             received: self.received.min(u32::MAX as u64) as u32,
             progress,
             message: self.message.clone(),
+            preview_running: self.preview_job.is_some(),
+            previews: self.previews,
         }
     }
 }
@@ -1006,5 +1194,85 @@ mod tests {
                 assert!(core.motion_refusal.is_none());
             }
         }
+    }
+
+    /// The live preview: due every `preview.every_points` new points while recording, one at a
+    /// time; a final computation asked during one is started at once and the preview yields
+    /// (dropped, said in the reply); finished previews carry their swab and the ensemble's
+    /// error at the tumor, which falls as the swab grows; `~/preview/convergence` keeps one
+    /// entry per preview and starts over with a cleared swab.
+    #[test]
+    fn previews_follow_the_swab_and_yield_to_the_final_computation() {
+        let d = tempfile::tempdir().unwrap();
+        let mut p = NodeParams { measured_cp_topic: "/PSM1/measured_cp".into(), journal_dir: d.path().display().to_string(), ..Default::default() };
+        p.frame_watch.topic = String::new();
+        p.preview.every_points = 100;
+        let mut core = NodeCore::new(p, None);
+        let smoothing = Config::default().surface.smoothing_iterations;
+        let case = Case::phantom(&TumorPlacement::default(), 1, smoothing).unwrap();
+        let swab = simulate_swab(&case.surface, &SwabOptions::default(), 1).unwrap();
+        let mut fed = 0;
+        let mut feed = |core: &mut NodeCore, upto: usize| {
+            for (i, q) in swab.points_robot.iter().enumerate().take(upto).skip(fed) {
+                let m = PoseStamped { header: convert::header("PSM1_base", 1 + i as i64), pose: Pose { position: Point { x: q.x / 1000.0, y: q.y / 1000.0, z: q.z / 1000.0 }, orientation: Quaternion::default() } };
+                core.on_pose(&m);
+            }
+            fed = upto;
+        };
+        let wait_preview = |core: &mut NodeCore| loop {
+            core.preview_job.as_ref()?;
+            if let Some(out) = core.poll_preview(5) {
+                return Some(out);
+            }
+            std::thread::sleep(std::time::Duration::from_millis(10));
+        };
+        core.start_swab();
+        feed(&mut core, 99);
+        assert!(!core.maybe_start_preview(1), "99 points: not due");
+        feed(&mut core, 120);
+        assert!(core.maybe_start_preview(1), "120 points: due");
+        assert!(!core.maybe_start_preview(1), "one preview at a time");
+        assert!(core.status(1).preview_running);
+        // The final computation, asked while the preview runs: started at once, the preview
+        // cancelled and dropped.
+        core.start_compute(&ComputeMarginRequest { risk_tolerance: 0.1, n_registrations: 200, method: "variable".into(), seed: 0 }, 2).unwrap();
+        assert!(core.preview_progress.is_cancelled());
+        assert!(!core.maybe_start_preview(1), "no preview while the computation runs");
+        let end = loop {
+            if let Some(e) = core.poll_compute() {
+                break e;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(10));
+        };
+        let JobEnd::Done(out) = end else { panic!("the computation did not finish") };
+        assert!(out.response.message.contains("the live preview from 120 swab points yielded to this computation"), "{}", out.response.message);
+        assert!(wait_preview(&mut core).is_none(), "the yielded preview is dropped");
+        assert_eq!((core.previews, core.convergence.swab_points.len()), (0, 0));
+        // The next is due 100 points after the one that yielded; previews run to their end at
+        // 220, 400 and all points.
+        feed(&mut core, 219);
+        assert!(!core.maybe_start_preview(3), "219 points: not due");
+        let mut got = Vec::new();
+        for upto in [220, 400, swab.points_robot.len()] {
+            feed(&mut core, upto);
+            assert!(core.maybe_start_preview(3), "due at {upto}");
+            got.push(wait_preview(&mut core).expect("a finished preview"));
+        }
+        for (out, n) in got.iter().zip([220u32, 400, swab.points_robot.len() as u32]) {
+            let r = &out.risk;
+            assert_eq!((r.swab_points, r.n_registrations, r.tolerance, r.method.as_str()), (n, 2000, 0.05, "variable"));
+            assert!(r.overall_risk_upper <= 0.05 && r.structure_names.is_empty() && r.model_check == "model check: off", "{r:?}");
+            let pts = out.margin_mesh.points.len();
+            assert!(pts > 0 && pts.is_multiple_of(3) && out.margin_mesh.colors.len() == pts && r.vertex_thickness_mm.len() == pts);
+            assert!(out.margin_mesh.frame_locked && out.margin_mesh.ns == "preview margin" && out.swab_guidance.points.len() > 3000);
+        }
+        let c = &core.convergence;
+        assert_eq!(c.swab_points, [220, 400, swab.points_robot.len() as u32]);
+        assert_eq!((core.previews, core.status(4).previews), (3, 3));
+        let e = &c.error_rms_at_tumor_mm;
+        eprintln!("preview error at the tumor {e:?} mm (linearised {:?}), volume {:?} cm³, time {:?} s", c.predicted_error_rms_mm, c.margin_volume_cm3, c.compute_time_s);
+        assert!(e[2] < e[0] && c.predicted_error_rms_mm[2] < c.predicted_error_rms_mm[0], "the error at the tumor falls as the swab grows: {e:?}");
+        core.clear_swab();
+        assert_eq!((core.previews, core.convergence.swab_points.len()), (0, 0));
     }
 }

@@ -1,0 +1,101 @@
+//! The live preview while swabbing: the variable margin on the swab so far, with a small
+//! ensemble at a looser risk tolerance, cheap enough to recompute every hundred points or so.
+//! The ROS node runs it in the background as the swab is recorded (`preview.*` parameters,
+//! `~/preview/…` topics); `safemargin bench` times it. It is a preview, not a plan: the model
+//! check and the structures at risk are left to the final computation, the distance-grid
+//! ensemble is calibrated by fewer exact registrations, and the margin mesh is simplified
+//! more. What it shows still encloses what it scored, and its risk is the one-sided bound at
+//! its own α.
+
+use std::sync::OnceLock;
+use std::time::Instant;
+
+use crate::config::{Config, Methods};
+use crate::displayed::MarginSurface;
+use crate::error::Result;
+use crate::math::{Iso3, Point3, Vector3};
+use crate::pipeline::{Case, Plan, PlanResult, Progress, RunCache};
+use crate::registration::target::MeshTarget;
+use crate::report::MarginMetrics;
+
+/// Exact registrations calibrating a preview's distance-grid ensemble (a plan's default is
+/// 250): enough to correct the grid's under-reporting at the preview's looser α, at a fifth
+/// of the cost.
+pub const PREVIEW_CALIBRATION: usize = 50;
+
+/// How far (mm) the preview's margin mesh may depart from the voxels' smoothed surface before
+/// it is made to enclose them again: a preview is refreshed every second or so, and its bytes
+/// share the console's link with the kinematics.
+pub const PREVIEW_MESH_ERROR_MM: f64 = 0.25;
+
+/// The engine configuration of a preview at `alpha` and `n_registrations`: the plan's, with
+/// the variable margin only, no model check, and at most [`PREVIEW_CALIBRATION`] exact
+/// registrations calibrating the grid.
+pub fn preview_config(base: &Config, alpha: f64, n_registrations: usize, seed: u64) -> Result<Config> {
+    let mut config = base.clone();
+    config.margin.alpha = alpha;
+    config.ensemble.n_registrations = n_registrations;
+    config.margin.methods = Methods::Variable;
+    config.seed = seed;
+    config.registration.model_check.enabled = false;
+    let r = &mut config.registration;
+    if r.ensemble_grid_mm.is_some() && r.ensemble_grid_calibration > 0 {
+        r.ensemble_grid_calibration = r.ensemble_grid_calibration.min(PREVIEW_CALIBRATION);
+    }
+    config.validate()?;
+    Ok(config)
+}
+
+/// One preview: the plan's result, the displayed margin surface and its metrics, and where
+/// the time went.
+pub struct Preview {
+    pub result: PlanResult,
+    pub surface: MarginSurface,
+    pub metrics: MarginMetrics,
+    /// Registration, ensemble and growth (s).
+    pub plan_s: f64,
+    /// The simplified, enclosing margin surface and its per-vertex values (s).
+    pub surface_s: f64,
+    pub total_s: f64,
+}
+
+/// What every preview of one case shares, made by the first preview: the registration
+/// target, working grid and ensemble distance grid ([`RunCache`]), and the tumor surface of
+/// the working grid (for the margin's thickness).
+#[derive(Default)]
+pub struct PreviewCache {
+    run: RunCache,
+    tumor: OnceLock<MeshTarget>,
+}
+
+/// A swab as far as it goes: points and tool axes (robot frame, mm; axes empty when some
+/// sample had no orientation).
+pub struct SwabSoFar<'a> {
+    pub points: &'a [Point3],
+    pub axes: &'a [Vector3],
+}
+
+/// Run one preview of `case` (its structures are not scored) from `guess`, with `config`
+/// from [`preview_config`]. A cancel through `progress` ends the plan early (its error).
+pub fn run(case: &Case, swab: SwabSoFar, guess: Iso3, config: &Config, cache: &PreviewCache, progress: &dyn Progress) -> Result<Preview> {
+    let start = Instant::now();
+    let mut case = case.clone();
+    case.structures.clear();
+    let plan = Plan { case, swab_robot: swab.points.to_vec(), swab_axes: swab.axes.to_vec(), guess, config: config.clone(), truth: None };
+    let result = plan.run_cached(progress, Some(&cache.run))?;
+    let plan_s = start.elapsed().as_secs_f64();
+    let t = Instant::now();
+    let none = || crate::error::MarginError::Invalid("a preview grows the variable margin, and none was grown".into());
+    let tumor = match cache.tumor.get() {
+        Some(t) => t,
+        None => {
+            let t = MeshTarget::new(&crate::displayed::tumor_surface(&result.roi))?;
+            cache.tumor.get_or_init(|| t)
+        }
+    };
+    let surface = crate::displayed::preview_margin(&result, config, PREVIEW_MESH_ERROR_MM, tumor).ok_or_else(none)?;
+    let grown = result.margins.first().ok_or_else(none)?;
+    let metrics = crate::report::metrics(&result.roi, grown, &surface);
+    let surface_s = t.elapsed().as_secs_f64();
+    Ok(Preview { result, surface, metrics, plan_s, surface_s, total_s: start.elapsed().as_secs_f64() })
+}
