@@ -44,3 +44,8 @@ safemargin:
     publish_base_tf: false    # /tf from base_tf_topic's frame to the swab's (when the dVRK does not)
     base_tf_topic: auto       # auto: /<ARM>/measured_cp for /<ARM>/local/measured_cp
     console_mesh_error_mm: 0.05   # simplification bound of the console meshes (they still enclose every scored voxel)
+    preview:                  # the live preview while recording (~/preview/*)
+      enabled: true
+      n_registrations: 2000   # ensemble of a preview (alpha * n_registrations >= 20)
+      alpha: 0.05             # its risk tolerance
+      every_points: 100       # new swab points between previews

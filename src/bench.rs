@@ -133,7 +133,10 @@ fn time_preview(plan: &Plan) -> Result<BenchPreview> {
     let swab = || crate::preview::SwabSoFar { points: &plan.swab_robot, axes: &plan.swab_axes };
     let first = crate::preview::run(&plan.case, swab(), plan.guess, &config, &cache, &())?.total_s;
     let p = crate::preview::run(&plan.case, swab(), plan.guess, &config, &cache, &())?;
-    let t = &p.result.timings;
+    let crate::preview::PreviewOf::Margin { result, surface, .. } = &p.of else {
+        return Err(crate::error::MarginError::Invalid("the benchmark's swab is too short for a preview margin".into()).into());
+    };
+    let t = &result.timings;
     Ok(BenchPreview {
         n_registrations: PREVIEW_BENCH_NR,
         alpha: PREVIEW_BENCH_ALPHA,
@@ -145,7 +148,7 @@ fn time_preview(plan: &Plan) -> Result<BenchPreview> {
         growth_s: t.growth_s.iter().map(|(_, s)| s).sum(),
         guidance_s: t.guidance_s,
         surface_s: p.surface_s,
-        mesh_triangles: p.surface.mesh.triangles.len(),
+        mesh_triangles: surface.mesh.triangles.len(),
     })
 }
 

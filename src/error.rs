@@ -73,6 +73,8 @@ pub enum MarginError {
     NoConvergence { iterations: usize, risk: f64, alpha: f64 },
     #[error("the margin growth was cancelled after {iterations} iterations")]
     Cancelled { iterations: usize },
+    #[error("the registration is too uncertain at the tumor for a margin here: the ensemble's error there is {error_rms_mm:.1} mm RMS (at most {limit_mm:.1} mm); swab more of the surface, nearer the tumor")]
+    TooUncertain { error_rms_mm: f64, limit_mm: f64 },
     #[error("{0}")]
     Invalid(String),
 }

@@ -785,19 +785,35 @@ impl Plan {
     /// [`Plan::run`], with what plans of this case and configuration share taken from `cache`
     /// ([`RunCache`]) when given.
     pub fn run_cached(&self, progress: &dyn Progress, cache: Option<&RunCache>) -> Result<PlanResult> {
+        self.run_registered(progress, cache, None)
+    }
+
+    /// The registration target, from `cache` when given (made there by the first plan).
+    pub fn cached_target<'c>(&self, cache: &'c RunCache) -> Result<(&'c dyn Target, usize)> {
+        if cache.target.get().is_none() {
+            let t = self.target_shared()?;
+            let _ = cache.target.set(t);
+        }
+        let (t, n) = cache.target.get().ok_or_else(|| MarginError::Invalid("the run cache lost its target".into()))?;
+        Ok((t.as_ref() as &dyn Target, *n))
+    }
+
+    /// [`Plan::run_cached`] from a nominal registration made already (against the cache's
+    /// target, [`Plan::cached_target`]), when given.
+    pub fn run_registered(&self, progress: &dyn Progress, cache: Option<&RunCache>, registered: Option<Nominal>) -> Result<PlanResult> {
+        self.run_gated(progress, cache, registered, None)
+    }
+
+    /// [`Plan::run_registered`] that stops before the growth, with
+    /// [`MarginError::TooUncertain`], when the ensemble's RMS error at the tumor centre exceeds
+    /// `max_error_rms_mm` (the live preview's gate: a margin that thick takes long to grow).
+    pub fn run_gated(&self, progress: &dyn Progress, cache: Option<&RunCache>, registered: Option<Nominal>, max_error_rms_mm: Option<f64>) -> Result<PlanResult> {
         self.config.validate()?;
         let mut timings = Timings::default();
         let t0 = Instant::now();
         let made;
         let (target, target_points): (&dyn Target, usize) = match cache {
-            Some(c) => {
-                if c.target.get().is_none() {
-                    let t = self.target_shared()?;
-                    let _ = c.target.set(t);
-                }
-                let (t, n) = c.target.get().ok_or_else(|| MarginError::Invalid("the run cache lost its target".into()))?;
-                (t.as_ref(), *n)
-            }
+            Some(c) => self.cached_target(c)?,
             None => {
                 made = self.target()?;
                 (made.0.as_ref(), made.1)
@@ -807,9 +823,14 @@ impl Plan {
         check_cancelled(progress)?;
 
         let t = Instant::now();
-        let starts = self.global_starts()?;
-        timings.global_search_s = t.elapsed().as_secs_f64();
-        let nominal = self.register_from(target, &starts)?;
+        let nominal = match registered {
+            Some(n) => n,
+            None => {
+                let starts = self.global_starts()?;
+                timings.global_search_s = t.elapsed().as_secs_f64();
+                self.register_from(target, &starts)?
+            }
+        };
         timings.nominal_registration_s = t.elapsed().as_secs_f64();
         check_cancelled(progress)?;
         let t = Instant::now();
@@ -820,6 +841,11 @@ impl Plan {
         let t = Instant::now();
         let EnsembleRun { ensemble: ens, grid_calibration, noise } = self.ensemble_cached(target, &nominal, progress, cache)?;
         timings.ensemble_s = t.elapsed().as_secs_f64();
+        let c = self.case.tumor_centre();
+        let err_rms = (ens.members.iter().map(|m| (m.error * c - c).norm_squared()).sum::<f64>() / ens.len().max(1) as f64).sqrt();
+        if let Some(limit_mm) = max_error_rms_mm.filter(|&l| !(err_rms <= l)) {
+            return Err(MarginError::TooUncertain { error_rms_mm: err_rms, limit_mm }.into());
+        }
 
         let t = Instant::now();
         let guidance = self.guidance(target, &nominal, noise.used_mm)?;
@@ -868,10 +894,8 @@ impl Plan {
         let structures = structure_results(&self.case, &roi, &model, &margins, self.config.margin.criterion);
         timings.structures_s = t.elapsed().as_secs_f64();
 
-        let c = self.case.tumor_centre();
         let mut rmses: Vec<f64> = ens.members.iter().map(|m| m.rmse_mm).collect();
         rmses.sort_by(f64::total_cmp);
-        let err_rms = (ens.members.iter().map(|m| (m.error * c - c).norm_squared()).sum::<f64>() / ens.len().max(1) as f64).sqrt();
         let registration = RegistrationSummary {
             metric: self.config.registration.icp.metric,
             target_points,

@@ -46,12 +46,32 @@ pub fn preview_config(base: &Config, alpha: f64, n_registrations: usize, seed: u
     Ok(config)
 }
 
-/// One preview: the plan's result, the displayed margin surface and its metrics, and where
-/// the time went.
+/// A preview's margin is grown only once the swab pins the pose down near the tumor: while
+/// the RMS registration error there exceeds this fraction of the working grid's padding
+/// (2.5 mm of the default 15), the preview shows only the error and where to swab next.
+/// Checked twice: linearised from the swab's point-to-plane information
+/// ([`crate::pipeline::Guidance`]) before the ensemble, and the ensemble's own before the
+/// growth (a short stroke's ensemble has wrong fits the linearisation does not see). A
+/// margin that thick would take tens of seconds to grow (43 s at 3.4 mm RMS, 200 points of
+/// the shipped bag), if it fits in the grid at all.
+pub const PREVIEW_MAX_ERROR_OF_PADDING: f64 = 1.0 / 6.0;
+
+/// What a preview shows: the margin, or, while the swab is too short for one, the error at the
+/// tumor and the guidance map only.
+pub enum PreviewOf {
+    Margin { result: Box<PlanResult>, surface: MarginSurface, metrics: MarginMetrics },
+    /// The nominal registration and the guidance map of a swab that does not yet pin the pose
+    /// down near the tumor: `error_rms_mm` is the error found above the limit (mm), the
+    /// linearised one (`guidance.error_rms_mm`) or, when that passed, the ensemble's.
+    SwabMore { nominal: crate::registration::Nominal, guidance: crate::pipeline::Guidance, error_rms_mm: f64, limit_mm: f64 },
+    /// The registration refused the swab so far (too few points, rival fits along a single
+    /// stroke, …): the reason.
+    Refused { reason: String },
+}
+
+/// One preview, and where the time went.
 pub struct Preview {
-    pub result: PlanResult,
-    pub surface: MarginSurface,
-    pub metrics: MarginMetrics,
+    pub of: PreviewOf,
     /// Registration, ensemble and growth (s).
     pub plan_s: f64,
     /// The simplified, enclosing margin surface and its per-vertex values (s).
@@ -82,7 +102,36 @@ pub fn run(case: &Case, swab: SwabSoFar, guess: Iso3, config: &Config, cache: &P
     let mut case = case.clone();
     case.structures.clear();
     let plan = Plan { case, swab_robot: swab.points.to_vec(), swab_axes: swab.axes.to_vec(), guess, config: config.clone(), truth: None };
-    let result = plan.run_cached(progress, Some(&cache.run))?;
+    // Registered first: is the swab long enough for a margin yet?
+    let (target, _) = plan.cached_target(&cache.run)?;
+    let nominal = match plan.global_starts().and_then(|starts| plan.register_from(target, &starts)) {
+        Ok(n) => n,
+        Err(crate::error::Error::Registration(e)) => {
+            let total_s = start.elapsed().as_secs_f64();
+            return Ok(Preview { of: PreviewOf::Refused { reason: e.to_string() }, plan_s: total_s, surface_s: 0.0, total_s });
+        }
+        Err(e) => return Err(e),
+    };
+    // σ: the configured noise or the fit's residual RMS, whichever is larger.
+    let sigma = match config.ensemble.noise_sd_mm {
+        crate::config::NoiseSd::Mm(v) => v.max(nominal.fit.rmse_mm),
+        crate::config::NoiseSd::Auto => nominal.fit.rmse_mm,
+    };
+    let guidance = plan.guidance(target, &nominal, sigma)?;
+    let limit_mm = PREVIEW_MAX_ERROR_OF_PADDING * config.grid.roi_padding_mm;
+    if !(guidance.error_rms_mm <= limit_mm) {
+        let total_s = start.elapsed().as_secs_f64();
+        let error_rms_mm = guidance.error_rms_mm;
+        return Ok(Preview { of: PreviewOf::SwabMore { nominal, guidance, error_rms_mm, limit_mm }, plan_s: total_s, surface_s: 0.0, total_s });
+    }
+    let nominal_pose = nominal.clone();
+    let result = match plan.run_gated(progress, Some(&cache.run), Some(nominal), Some(limit_mm)) {
+        Err(crate::error::Error::Margin(crate::error::MarginError::TooUncertain { error_rms_mm, .. })) => {
+            let total_s = start.elapsed().as_secs_f64();
+            return Ok(Preview { of: PreviewOf::SwabMore { nominal: nominal_pose, guidance, error_rms_mm, limit_mm }, plan_s: total_s, surface_s: 0.0, total_s });
+        }
+        r => r?,
+    };
     let plan_s = start.elapsed().as_secs_f64();
     let t = Instant::now();
     let none = || crate::error::MarginError::Invalid("a preview grows the variable margin, and none was grown".into());
@@ -97,5 +146,26 @@ pub fn run(case: &Case, swab: SwabSoFar, guess: Iso3, config: &Config, cache: &P
     let grown = result.margins.first().ok_or_else(none)?;
     let metrics = crate::report::metrics(&result.roi, grown, &surface);
     let surface_s = t.elapsed().as_secs_f64();
-    Ok(Preview { result, surface, metrics, plan_s, surface_s, total_s: start.elapsed().as_secs_f64() })
+    Ok(Preview { of: PreviewOf::Margin { result: Box::new(result), surface, metrics }, plan_s, surface_s, total_s: start.elapsed().as_secs_f64() })
+}
+
+/// One preview of a growing swab, as `safemargin preview` reports it.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct PreviewStep {
+    pub swab_points: usize,
+    /// A margin was grown (else: the swab does not pin the pose down near the tumor yet).
+    pub margin: bool,
+    /// The ensemble's RMS error at the tumor centre (mm; NaN → null without a margin).
+    pub error_rms_at_tumor_mm: Option<f64>,
+    /// The linearised one, from the swab's information (the guidance map's; NaN → null when
+    /// the registration refused the swab).
+    pub predicted_error_rms_mm: f64,
+    /// Without a margin: the error that stopped it (the linearised one, or the ensemble's when
+    /// that passed).
+    pub stopped_at_error_rms_mm: Option<f64>,
+    /// Why the registration refused the swab so far, when it did.
+    pub refused: Option<String>,
+    pub overall_risk_upper: Option<f64>,
+    pub margin_volume_cm3: Option<f64>,
+    pub compute_s: f64,
 }

@@ -557,3 +557,51 @@ fn a_real_rclpy_graph_on_fastdds_swabs_computes_and_receives_every_output() {
     assert_eq!((f["accepted"].as_bool(), f["status"].as_i64()), (Some(true), Some(6)), "{f}");
     assert!(f["result"]["message"].as_str().unwrap().contains("at least 20"), "{f}");
 }
+
+/// The live preview in real rclpy (rmw_fastrtps_cpp): while the bag plays, previews arrive
+/// with their swab growing and their risk within the preview's α, each with its mesh, the
+/// convergence of the error at the tumor and a refreshed ~/swab_guidance; at least two
+/// before the final margin; a ComputeMargin asked while a preview runs is served, the preview
+/// yielding to it (said in the reply) instead of finishing first.
+#[test]
+fn previews_arrive_while_swabbing_and_yield_to_compute_margin_in_rclpy() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let st = Command::new(root.join("scripts/setup-ros.sh")).status().expect("run scripts/setup-ros.sh");
+    assert!(st.success(), "scripts/setup-ros.sh failed");
+    let all = scenario("preview");
+    let r = &all["preview"];
+    eprintln!("node's previews: {}", all["preview_log"]);
+    let risks = r["preview_risk"].as_array().unwrap();
+    let final_t = r["final_risk"][0]["t"].as_f64().unwrap_or_else(|| panic!("no final margin: {r}"));
+    let before: Vec<&Value> = risks.iter().filter(|p| p["t"].as_f64().unwrap() < final_t).collect();
+    assert!(before.len() >= 2, "{} previews before the final margin: {r}", before.len());
+    let points: Vec<u64> = risks.iter().map(|p| p["swab_points"].as_u64().unwrap()).collect();
+    assert!(points.windows(2).all(|w| w[0] < w[1]) && points[0] >= 100, "previews of a growing swab: {points:?}");
+    for p in risks {
+        assert_eq!((p["n_registrations"].as_u64(), p["tolerance"].as_f64()), (Some(2000), Some(0.05)), "{p}");
+        assert!(p["overall_risk_upper"].as_f64().unwrap() <= 0.05 && p["error_rms_at_tumor_mm"].as_f64().unwrap() > 0.0, "{p}");
+    }
+    let meshes = r["preview_mesh"].as_array().unwrap();
+    assert!(meshes.len() >= 2, "{}", r["preview_mesh"]);
+    for m in meshes {
+        let n = m["points"].as_u64().unwrap();
+        assert!(n > 0 && n.is_multiple_of(3) && m["colors"].as_u64() == Some(n) && m["ns"] == "preview margin" && m["frame_locked"] == true && m["frame"] == "PSM1_base", "{m}");
+    }
+    // The convergence: one entry per preview, in order; those with a margin carry the
+    // ensemble's error at the tumor (the others null: the swab did not pin the pose down yet).
+    let c = &r["convergence"];
+    let cp: Vec<u64> = c["swab_points"].as_array().unwrap().iter().map(|x| x.as_u64().unwrap()).collect();
+    let err = c["error_rms_at_tumor_mm"].as_array().unwrap();
+    assert!(cp.len() >= 2 && cp.windows(2).all(|w| w[0] < w[1]) && err.len() == cp.len(), "{c}");
+    let with_margin: Vec<u64> = cp.iter().zip(err).filter(|(_, e)| e.is_f64()).map(|(p, _)| *p).collect();
+    assert!(!with_margin.is_empty() && with_margin.iter().all(|p| points.contains(p)), "{c}");
+    // ~/swab_guidance while swabbing (from a preview), before the final computation.
+    let g = r["guidance"].as_array().unwrap();
+    assert!(g.first().is_some_and(|x| x["t"].as_f64().unwrap() < final_t && x["points"].as_u64().unwrap() > 3000), "{}", r["guidance"]);
+    // ComputeMargin during a preview: served, the preview yielding.
+    let attempts = r["attempts"].as_array().unwrap();
+    let last = attempts.last().unwrap_or_else(|| panic!("ComputeMargin never asked during a preview: {r}"));
+    assert_eq!(last["success"], true, "{last}");
+    assert!(last["message"].as_str().unwrap().contains("yielded to this computation"), "no attempt met a running preview: {attempts:?}");
+    assert!(r["status_preview_running_seen"] == true);
+}

@@ -498,3 +498,85 @@ mod tests {
         assert_eq!(per_alpha.n_registrations, 500);
     }
 }
+
+/// What `safemargin preview` wrote.
+#[derive(Debug, serde::Serialize)]
+pub struct PreviewSummary {
+    pub command: String,
+    pub case_seed: u64,
+    pub every_points: usize,
+    pub n_registrations: usize,
+    pub alpha: f64,
+    pub limit_mm: f64,
+    pub steps: Vec<crate::preview::PreviewStep>,
+    pub out: PathBuf,
+}
+
+/// `safemargin preview`: the node's live preview replayed on the built-in phantom's traced
+/// swab (the shipped bag's path), every `every` points: `preview.json` (each step's error at
+/// the tumor, risk bound, volume and time), `preview.png` (the error against the swab points
+/// beside an axial slice with every preview margin, the tumor and the collecting system) and
+/// `preview-guidance.png` (where to swab next, after the first step).
+pub fn preview_replay(config: Config, case_seed: u64, every: usize, nr: usize, alpha: f64, out: &Path, overwrite: bool, command: &str) -> Result<PreviewSummary> {
+    if every == 0 {
+        return Err(crate::error::ConfigError::field("--every", every, "at least 1").into());
+    }
+    let config = crate::preview::preview_config(&config, alpha, nr, config.seed)?;
+    let dir = OutputDir::create(out, overwrite)?;
+    let mut case = Case::phantom(&TumorPlacement::default(), case_seed, config.surface.smoothing_iterations)?;
+    let structures = vec![crate::config::StructureSpec { segment: crate::pipeline::COLLECTING_SYSTEM.into(), tolerance: crate::config::DEFAULT_STRUCTURE_TOLERANCE, file: None }];
+    case.set_structures(&structures, None)?;
+    let swab = crate::phantom::traced_swab(&case.surface, case_seed)?;
+    let cache = crate::preview::PreviewCache::default();
+    let n_all = swab.points_robot.len();
+    let mut counts: Vec<usize> = (every..n_all).step_by(every).collect();
+    counts.push(n_all);
+    let mut steps = Vec::new();
+    let mut margins: Vec<(usize, Vec<u8>)> = Vec::new();
+    let mut roi_shown = None;
+    let mut first_guidance = None;
+    let limit_mm = crate::preview::PREVIEW_MAX_ERROR_OF_PADDING * config.grid.roi_padding_mm;
+    for &n in &counts {
+        let p = crate::preview::run(&case, crate::preview::SwabSoFar { points: &swab.points_robot[..n], axes: &swab.tool_axes_robot[..n] }, swab.initial_guess, &config, &cache, &())?;
+        let step = match &p.of {
+            crate::preview::PreviewOf::Refused { reason } => crate::preview::PreviewStep { swab_points: n, margin: false, error_rms_at_tumor_mm: None, predicted_error_rms_mm: f64::NAN, stopped_at_error_rms_mm: None, refused: Some(reason.clone()), overall_risk_upper: None, margin_volume_cm3: None, compute_s: p.total_s },
+            crate::preview::PreviewOf::SwabMore { guidance, error_rms_mm, .. } => {
+                first_guidance.get_or_insert_with(|| guidance.clone());
+                crate::preview::PreviewStep { swab_points: n, margin: false, error_rms_at_tumor_mm: None, predicted_error_rms_mm: guidance.error_rms_mm, stopped_at_error_rms_mm: Some(*error_rms_mm), refused: None, overall_risk_upper: None, margin_volume_cm3: None, compute_s: p.total_s }
+            }
+            crate::preview::PreviewOf::Margin { result, metrics, .. } => {
+                first_guidance.get_or_insert_with(|| result.guidance.clone());
+                let shown = crate::displayed::margin_voxels(&result.roi, &result.margins[0].margin);
+                margins.push((n, shown.iter().zip(&result.roi.tumor).map(|(&m, &t)| m | t).collect()));
+                if roi_shown.is_none() {
+                    roi_shown = Some((result.roi.geometry.clone(), result.roi.kidney.clone(), result.roi.segmented_tumor.clone()));
+                }
+                crate::preview::PreviewStep {
+                    swab_points: n,
+                    margin: true,
+                    error_rms_at_tumor_mm: Some(result.registration.error_rms_at_tumor_mm),
+                    predicted_error_rms_mm: result.guidance.error_rms_mm,
+                    stopped_at_error_rms_mm: None,
+                    refused: None,
+                    overall_risk_upper: Some(metrics.risk_upper_95),
+                    margin_volume_cm3: Some(metrics.margin_volume_cm3),
+                    compute_s: p.total_s,
+                }
+            }
+        };
+        tracing::info!("preview at {n} swab points: {}", if let Some(r) = &step.refused { format!("registration refused ({r})") } else if step.margin { format!("margin {:.2} cm³, error at the tumor {:.3} mm RMS, {:.2} s", step.margin_volume_cm3.unwrap_or(f64::NAN), step.error_rms_at_tumor_mm.unwrap_or(f64::NAN), step.compute_s) } else { format!("no margin yet (error {:.1} mm RMS), {:.2} s", step.stopped_at_error_rms_mm.unwrap_or(f64::NAN), step.compute_s) });
+        steps.push(step);
+    }
+    if let Some((geometry, kidney, tumor)) = &roi_shown {
+        let structure = case.structures.first().map(|s| &s.mask);
+        crate::report::figures::preview_png(&dir.path("preview.png"), &steps, limit_mm, geometry, kidney, tumor, structure, &margins, &case.tumor_centre())?;
+    }
+    if let Some(g) = &first_guidance {
+        crate::report::figures::guidance_png(&dir.path("preview-guidance.png"), &case.surface, g, &case.tumor_centre())?;
+    }
+    let summary = PreviewSummary { command: command.to_string(), case_seed, every_points: every, n_registrations: nr, alpha, limit_mm, steps, out: out.to_path_buf() };
+    let json = serde_json::to_string_pretty(&summary).map_err(|e| crate::error::OutputError::io(dir.path("preview.json"), std::io::Error::other(e)))?;
+    std::fs::write(dir.path("preview.json"), json).map_err(|e| crate::error::OutputError::io(dir.path("preview.json"), e))?;
+    dir.commit()?;
+    Ok(summary)
+}

@@ -41,6 +41,28 @@ enum Command {
         #[command(flatten)]
         common: Common,
     },
+    /// The ROS node's live preview replayed on the built-in phantom's traced swab (the shipped
+    /// bag's path): a variable margin every --every points, as the node computes it while the
+    /// surgeon swabs. Writes preview.json, preview.png (the error at the tumor converging, the
+    /// preview margins on a slice with the collecting system) and preview-guidance.png.
+    Preview {
+        /// Output directory (default `safemargin-preview`, replaced on each run).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        #[arg(long, default_value_t = 1)]
+        case_seed: u64,
+        /// New swab points between previews (the node's preview.every_points).
+        #[arg(long, default_value_t = 50)]
+        every: usize,
+        /// Ensemble size of a preview (preview.n_registrations).
+        #[arg(long, default_value_t = 2000)]
+        preview_nr: usize,
+        /// Risk tolerance of a preview (preview.alpha).
+        #[arg(long, default_value_t = 0.05)]
+        preview_alpha: f64,
+        #[command(flatten)]
+        common: Common,
+    },
     /// Segmentation + swab + initial guess → margin, meshes, report.
     Plan {
         /// Segmentation: .seg.nrrd, labelmap .nrrd, .nii or .nii.gz.
@@ -490,6 +512,31 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             };
             let s = app::demo(config, case_seed, &out, overwrite, &bars, &command_line)?;
             print_run(&s, common.json, common.quiet)
+        }
+        Command::Preview { out, case_seed, every, preview_nr, preview_alpha, common } => {
+            init_logging(common.quiet || common.json);
+            let config = common.config()?;
+            let (out, overwrite) = match out {
+                Some(o) => (o, common.overwrite),
+                None => (PathBuf::from("safemargin-preview"), true),
+            };
+            let s = app::preview_replay(config, case_seed, every, preview_nr, preview_alpha, &out, overwrite, &command_line)?;
+            if common.json {
+                println!("{}", serde_json::to_string_pretty(&s)?);
+            } else if !common.quiet {
+                println!("live preview every {every} points (Nr {preview_nr}, alpha {preview_alpha}; a margin once the error at the tumor is at most {:.1} mm RMS):", s.limit_mm);
+                for st in &s.steps {
+                    match (st.margin_volume_cm3, st.error_rms_at_tumor_mm, st.overall_risk_upper) {
+                        (Some(v), Some(e), Some(u)) => println!("  {:>4} points  error {e:.3} mm  margin {v:.2} cm³  bound {u:.4}  {:.2} s", st.swab_points, st.compute_s),
+                        _ => match &st.refused {
+                            Some(r) => println!("  {:>4} points  no margin yet: {}  {:.2} s", st.swab_points, r.split(':').next().unwrap_or(r), st.compute_s),
+                            None => println!("  {:>4} points  error {:.1} mm: no margin yet  {:.2} s", st.swab_points, st.stopped_at_error_rms_mm.unwrap_or(f64::NAN), st.compute_s),
+                        },
+                    }
+                }
+                println!("wrote {}/preview.json, preview.png, preview-guidance.png", s.out.display());
+            }
+            Ok(())
         }
         Command::Plan { segmentation, kidney_segment, tumor_segment, tumor_file, surface, swab, guess, truth, structures, structures_from, out, common } => {
             init_logging(common.quiet || common.json);

@@ -582,6 +582,35 @@ pub fn simulate_swab_with(organ: &TriMesh, opts: &SwabOptions, seed: u64, truth:
     Ok(SimulatedSwab { points_robot, tool_axes_robot, robot_from_image: truth_pose, initial_guess, patch_triangles, patch_area_mm2: patch_area, exposed_area_mm2: exposed_area })
 }
 
+/// Order points into a path (greedy nearest neighbour from the first point): the indices.
+/// The default simulated swab (seed `seed`) as a surgeon traces it: the points in the order
+/// of a path over the tissue (ordered by the noise-free twin, so the noise does not chain
+/// alike points), as the shipped bags replay it.
+pub fn traced_swab(organ: &TriMesh, seed: u64) -> Result<SimulatedSwab, VolumeError> {
+    let mut swab = simulate_swab(organ, &SwabOptions::default(), seed)?;
+    let clean = simulate_swab(organ, &SwabOptions { noise_sd_mm: 0.0, ..SwabOptions::default() }, seed)?;
+    let order = path_order(&clean.points_robot);
+    swab.points_robot = order.iter().map(|&k| swab.points_robot[k]).collect();
+    swab.tool_axes_robot = order.iter().map(|&k| swab.tool_axes_robot[k]).collect();
+    Ok(swab)
+}
+
+pub fn path_order(points: &[Point3]) -> Vec<usize> {
+    let mut left: Vec<usize> = (0..points.len()).collect();
+    let mut out = Vec::with_capacity(points.len());
+    if left.is_empty() {
+        return out;
+    }
+    let mut cur = left.swap_remove(0);
+    out.push(cur);
+    while !left.is_empty() {
+        let (i, _) = left.iter().enumerate().map(|(i, &k)| (i, (points[k] - points[cur]).norm_squared())).fold((0, f64::MAX), |a, b| if b.1 < a.1 { b } else { a });
+        cur = left.swap_remove(i);
+        out.push(cur);
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

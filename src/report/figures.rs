@@ -285,3 +285,92 @@ pub fn guidance_png(path: &Path, surface: &crate::mesh::TriMesh, g: &crate::pipe
         Ok(())
     })
 }
+
+/// The live preview converging (`safemargin preview`): left, the RMS registration error at the
+/// tumor against the swab points (the ensemble's where a margin was grown, the linearised one
+/// at every step, the limit below which a margin is grown) and each preview margin's volume;
+/// right, an axial slice through `centre` with the kidney, the tumor, the structure at risk and
+/// every preview margin's outline, light (few points) to dark (the whole swab).
+#[allow(clippy::too_many_arguments)]
+pub fn preview_png(path: &Path, steps: &[crate::preview::PreviewStep], limit_mm: f64, geometry: &crate::volume::Geometry, kidney: &[u8], tumor: &[u8], structure: Option<&crate::volume::Mask>, margins: &[(usize, Vec<u8>)], centre: &Point3) -> Result<(), OutputError> {
+    let text = fonts_available();
+    let (w, h) = (PANEL * 2 + 60, PANEL + if text { 80 } else { 0 });
+    let shade = |k: usize| {
+        let u = if margins.len() > 1 { k as f64 / (margins.len() - 1) as f64 } else { 1.0 };
+        RGBColor((200.0 - 170.0 * u) as u8, (240.0 - 90.0 * u) as u8, (120.0 - 60.0 * u) as u8)
+    };
+    png_figure(path, (w, h), |root| {
+        let y0 = if text { 30 } else { 0 };
+        let (body, _) = root.split_vertically(PANEL + y0 as u32 + 20);
+        let (left, right) = body.split_horizontally(PANEL + 40);
+        let (top, bottom) = left.margin(y0 as u32, 0, 0, 0).split_vertically(PANEL * 3 / 5);
+        let xmax = steps.iter().map(|s| s.swab_points).max().unwrap_or(1) as f64 * 1.05;
+        let ymax = steps.iter().map(|s| s.stopped_at_error_rms_mm.unwrap_or(0.0).max(s.error_rms_at_tumor_mm.unwrap_or(0.0))).filter(|e| e.is_finite()).fold(limit_mm, f64::max) * 1.5;
+        let mut c = ChartBuilder::on(&top)
+            .margin(8)
+            .x_label_area_size(if text { 20 } else { 0 })
+            .y_label_area_size(if text { 50 } else { 0 })
+            .build_cartesian_2d(0.0..xmax, (0.1..ymax).log_scale())
+            .map_err(|e| perr(path, e))?;
+        if text {
+            c.configure_mesh().y_desc("error at the tumor, mm RMS").label_style(("sans-serif", 12)).draw().map_err(|e| perr(path, e))?;
+        }
+        c.draw_series(LineSeries::new([(0.0, limit_mm), (xmax, limit_mm)], RGBColor(150, 150, 150).stroke_width(1))).map_err(|e| perr(path, e))?;
+        c.draw_series(LineSeries::new(steps.iter().filter(|s| s.margin).map(|s| (s.swab_points as f64, s.predicted_error_rms_mm)), RGBColor(60, 120, 255).stroke_width(2))).map_err(|e| perr(path, e))?;
+        c.draw_series(steps.iter().filter_map(|s| s.error_rms_at_tumor_mm.map(|e| Circle::new((s.swab_points as f64, e), 4, RGBColor(40, 150, 60).filled())))).map_err(|e| perr(path, e))?;
+        // No margin yet: the error that stopped it (red), or the registration refused (at the top).
+        c.draw_series(steps.iter().filter(|s| !s.margin).map(|s| {
+            let y = s.stopped_at_error_rms_mm.filter(|e| e.is_finite()).map_or(ymax / 1.3, |e| e.min(ymax / 1.3));
+            Cross::new((s.swab_points as f64, y), 5, RGBColor(220, 50, 50).stroke_width(2))
+        }))
+        .map_err(|e| perr(path, e))?;
+        let vmax = steps.iter().filter_map(|s| s.margin_volume_cm3).fold(1.0, f64::max) * 1.2;
+        let mut v = ChartBuilder::on(&bottom)
+            .margin(8)
+            .x_label_area_size(if text { 30 } else { 0 })
+            .y_label_area_size(if text { 50 } else { 0 })
+            .build_cartesian_2d(0.0..xmax, 0.0..vmax)
+            .map_err(|e| perr(path, e))?;
+        if text {
+            v.configure_mesh().x_desc("swab points").y_desc("margin, cm³").label_style(("sans-serif", 12)).draw().map_err(|e| perr(path, e))?;
+        }
+        let grown: Vec<(f64, f64)> = steps.iter().filter_map(|s| s.margin_volume_cm3.map(|x| (s.swab_points as f64, x))).collect();
+        v.draw_series(LineSeries::new(grown.iter().copied(), RGBColor(40, 150, 60).stroke_width(2))).map_err(|e| perr(path, e))?;
+        v.draw_series(grown.iter().enumerate().map(|(k, &p)| Circle::new(p, 4, shade(k).filled()))).map_err(|e| perr(path, e))?;
+        // The slice: radiological axial view, 45 mm field.
+        let fov_mm = 45.0;
+        let mm_per_px = fov_mm / PANEL as f64;
+        let (x0, sy0) = (PANEL as i32 + 50, y0);
+        let point = |px: i64, py: i64| centre + Vector3::x() * ((px as f64 - PANEL as f64 / 2.0) * mm_per_px) + Vector3::y() * ((py as f64 - PANEL as f64 / 2.0) * mm_per_px);
+        let on = |d: &[u8], px: i64, py: i64| geometry.nearest_voxel(&point(px, py)).is_some_and(|i| d[i] != 0);
+        let in_structure = |px: i64, py: i64| structure.is_some_and(|m| m.geometry.nearest_voxel(&point(px, py)).is_some_and(|i| m.data[i] != 0));
+        for py in 0..PANEL as i64 {
+            for px in 0..PANEL as i64 {
+                let mut col = RGBColor(20, 20, 24);
+                if on(kidney, px, py) {
+                    col = RGBColor(150, 130, 120);
+                }
+                if in_structure(px, py) {
+                    col = RGBColor(235, 205, 60);
+                }
+                if on(tumor, px, py) {
+                    col = RGBColor(210, 50, 50);
+                }
+                for (k, (_, m)) in margins.iter().enumerate() {
+                    let here = on(m, px, py);
+                    if here != on(m, px + 1, py) || here != on(m, px, py + 1) {
+                        col = shade(k);
+                    }
+                }
+                right.draw_pixel((x0 - (PANEL as i32 + 40) + px as i32, sy0 + py as i32), &col).map_err(|e| perr(path, e))?;
+            }
+        }
+        if text {
+            let style = ("sans-serif", 16).into_font().color(&BLACK);
+            root.draw_text("live preview: error at the tumor (green: ensemble, blue: linearised; red x: no margin yet; grey: limit)", &style, (10, 6)).map_err(|e| perr(path, e))?;
+            let legend = format!("axial, {fov_mm:.0} mm: red tumor, yellow collecting system, outlines: preview margins at {} points", margins.iter().map(|(n, _)| n.to_string()).collect::<Vec<_>>().join(", "));
+            root.draw_text(&legend, &("sans-serif", 14).into_font().color(&BLACK), (10, h as i32 - 24)).map_err(|e| perr(path, e))?;
+        }
+        Ok(())
+    })
+}

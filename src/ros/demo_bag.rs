@@ -17,23 +17,6 @@ pub const POSE_TOPIC: &str = "/PSM1/measured_cp";
 pub const PEDAL_TOPIC: &str = "/console/coag";
 pub const FRAME: &str = "PSM1_base";
 
-/// Order points into a path (greedy nearest neighbour from the first point): the indices.
-fn path_order(points: &[Point3]) -> Vec<usize> {
-    let mut left: Vec<usize> = (0..points.len()).collect();
-    let mut out = Vec::with_capacity(points.len());
-    if left.is_empty() {
-        return out;
-    }
-    let mut cur = left.swap_remove(0);
-    out.push(cur);
-    while !left.is_empty() {
-        let (i, _) = left.iter().enumerate().map(|(i, &k)| (i, (points[k] - points[cur]).norm_squared())).fold((0, f64::MAX), |a, b| if b.1 < a.1 { b } else { a });
-        cur = left.swap_remove(i);
-        out.push(cur);
-    }
-    out
-}
-
 fn pose_msg(stamp_ns: i64, p_mm: &Point3, q: &UnitQuat) -> PoseStamped {
     let c = q.quaternion().coords;
     PoseStamped { header: header(FRAME, stamp_ns), pose: Pose { position: Point { x: p_mm.x / 1000.0, y: p_mm.y / 1000.0, z: p_mm.z / 1000.0 }, orientation: Quaternion { x: c.x, y: c.y, z: c.z, w: c.w } } }
@@ -85,7 +68,7 @@ pub fn write_phantom_bag_with(out: &Path, case_seed: u64, reality: &BagReality) 
     // (the same draws with σ = 0). Chaining the noisy points by nearest neighbour would pair
     // points whose noise moved them alike, a serial correlation no swab has.
     let clean = simulate(&SwabOptions { noise_sd_mm: 0.0, ..opts })?;
-    let order = path_order(&clean.points_robot);
+    let order = crate::phantom::path_order(&clean.points_robot);
     let path: Vec<Point3> = order.iter().map(|&k| swab.points_robot[k]).collect();
     let quats: Vec<UnitQuat> = order.iter().map(|&k| crate::registration::io::orientation_of_axis(&swab.tool_axes_robot[k])).collect();
     let topics = vec![

@@ -11,7 +11,10 @@ secs="${SOAK_SECONDS:-40}"
 # The node runs with a fixed mmap threshold: blocks above 64 KiB go back to the system when
 # freed, so RSS after a computation is live memory, not what glibc keeps cached from the peak.
 export GLIBC_TUNABLES=glibc.malloc.mmap_threshold=65536
-pid=$(node n -p gate_topic:=/console/coag -p n_registrations:=200 -p risk_tolerance:=0.1 -p method:=variable -p swab.max_points:=1500 \
+# Live previews off: the memory is judged per computation, and a preview's caches (its
+# distance grid, working grid and target, ~35 MB, made once) and the CPU it takes between
+# the computations would confound that slope (tests/ros/preview.sh covers the previews).
+pid=$(node n -p gate_topic:=/console/coag -p n_registrations:=200 -p risk_tolerance:=0.1 -p method:=variable -p swab.max_points:=1500 -p preview.enabled:=false \
   -p plan.segmentation:="$work/case/phantom.seg.nrrd" -p plan.initial_guess:="$work/case/initial_guess.json")
 rss() { awk '/VmRSS/ {print $2}' "/proc/$pid/status"; }
 "$bin/safemargin" bag play "$root/bags/phantom_swab" --rate 10 --for "$secs" --json > "$work/played.json" &

@@ -347,7 +347,8 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
     let mut held: Option<crate::ros::node::ComputeOutputs> = None;
     // The newest preview and its convergence, and the newest guidance map (a preview's or
     // the final computation's, whichever came last).
-    let mut held_preview: Option<(crate::ros::node::PreviewOutputs, SwabConvergence)> = None;
+    let mut held_preview: Option<(Marker, MarginRisk)> = None;
+    let mut convergence: Option<SwabConvergence> = None;
     let mut guidance: Option<Marker> = None;
     const LATCHED: usize = 11;
     let mut matched = [0usize; LATCHED]; // margin, tumor, overlay, risk, registration, swab, tf_static, swab guidance, preview margin, preview risk, convergence
@@ -751,9 +752,16 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
         // The live preview: a finished one is published (with the guidance map of its swab),
         // the next one started when due.
         if let Some(p) = core.poll_preview(clock!()) {
-            guidance = Some(p.swab_guidance.clone());
-            held_preview = Some((p, core.convergence.clone()));
-            matched[7..].fill(usize::MAX);
+            if let Some(g) = p.swab_guidance {
+                guidance = Some(g);
+                matched[7] = usize::MAX;
+            }
+            convergence = Some(core.convergence.clone());
+            matched[10] = usize::MAX;
+            if let Some(m) = p.margin {
+                held_preview = Some(m);
+                matched[8..10].fill(usize::MAX);
+            }
             last_match_check = Instant::now() - Duration::from_secs(10);
         }
         if pending_compute.is_none() && core.maybe_start_preview(clock!()) {
@@ -826,16 +834,16 @@ pub fn run(mut core: NodeCore, opts: RunOptions) -> Result<(), String> {
                     let _ = pub_guidance.publish(g.clone());
                 }
             }
-            if let Some((p, c)) = &held_preview {
-                // The small ones first, as above.
-                if fresh(10) {
-                    let _ = pub_convergence.publish(c.clone());
-                }
+            // The small ones first, as above.
+            if let (true, Some(c)) = (fresh(10), &convergence) {
+                let _ = pub_convergence.publish(c.clone());
+            }
+            if let Some((mesh, risk)) = &held_preview {
                 if fresh(9) {
-                    let _ = pub_preview_risk.publish(p.risk.clone());
+                    let _ = pub_preview_risk.publish(risk.clone());
                 }
                 if fresh(8) {
-                    let _ = pub_preview_margin.publish(p.margin_mesh.clone());
+                    let _ = pub_preview_margin.publish(mesh.clone());
                 }
             }
             if fresh(5) {

@@ -150,9 +150,26 @@ pub struct JobProgress {
     risk: AtomicU64,
     alpha: f64,
     cancel: AtomicBool,
+    /// A preview gives up at this time (cancels itself): see [`PREVIEW_TIME_LIMIT_S`].
+    deadline: Option<Instant>,
 }
 
+/// A preview that has not finished after this long (s) gives up: the next one, on more
+/// points, starts instead (the preview's gate on the error at the tumor keeps most previews
+/// near a second).
+pub const PREVIEW_TIME_LIMIT_S: f64 = 10.0;
+
 impl JobProgress {
+    /// The progress of a preview, which cancels itself after `limit_s`.
+    pub fn with_deadline(alpha: f64, methods: Methods, limit_s: f64) -> Self {
+        JobProgress { deadline: Some(Instant::now() + std::time::Duration::from_secs_f64(limit_s)), ..Self::new(alpha, methods) }
+    }
+
+    /// The deadline passed.
+    pub fn timed_out(&self) -> bool {
+        self.deadline.is_some_and(|d| Instant::now() >= d)
+    }
+
     pub fn new(alpha: f64, methods: Methods) -> Self {
         let nan = f64::NAN.to_bits();
         JobProgress {
@@ -166,6 +183,7 @@ impl JobProgress {
             risk: AtomicU64::new(nan),
             alpha,
             cancel: AtomicBool::new(false),
+            deadline: None,
         }
     }
 
@@ -176,7 +194,7 @@ impl JobProgress {
     }
 
     pub fn is_cancelled(&self) -> bool {
-        self.cancel.load(Ordering::SeqCst)
+        self.cancel.load(Ordering::SeqCst) || self.timed_out()
     }
 
     fn set_stage(&self, stage: &'static str) {
@@ -429,15 +447,17 @@ fn margin_risk(frame: &str, stamp_ns: i64, alpha: f64, s: &crate::displayed::Mar
 
 /// What one preview publishes.
 pub struct PreviewOutputs {
-    /// `~/preview/margin_mesh`: the preview's variable margin, coloured by thickness.
-    pub margin_mesh: Marker,
-    /// `~/preview/margin_risk` (model check off, no structures: the final computation's).
-    pub risk: MarginRisk,
-    /// `~/swab_guidance` from the swab so far.
-    pub swab_guidance: Marker,
+    /// `~/preview/margin_mesh` (the preview's variable margin, coloured by thickness) and
+    /// `~/preview/margin_risk` (model check off, no structures: the final computation's);
+    /// none while the swab is too short for a margin ([`crate::preview::PreviewOf::SwabMore`]).
+    pub margin: Option<(Marker, MarginRisk)>,
+    /// `~/swab_guidance` from the swab so far (none when its registration was refused).
+    pub swab_guidance: Option<Marker>,
     /// This preview's entry of `~/preview/convergence`: swab points, ensemble error RMS at the
-    /// tumor, its linearised prediction, risk bound, volume, time.
+    /// tumor (NaN without a margin), its linearised prediction, risk bound, volume, time.
     pub entry: (u32, f64, f64, f64, f64, f64),
+    /// Why there is no margin yet, in words.
+    pub note: Option<String>,
 }
 
 /// One live preview ([`crate::ros::params::PreviewParams`], [`crate::preview`]): the variable
@@ -450,16 +470,35 @@ pub fn compute_preview(base: &PlanBase, job: Job, progress: &JobProgress) -> Res
     if progress.is_cancelled() {
         return Err("cancelled".into());
     }
-    let robot_from_image = p.result.nominal.image_from_robot.inverse();
-    let colours: Vec<ColorRGBA> = p.surface.thickness_mm.iter().map(|&t| convert::thickness_colour(t, 3.0)).collect();
-    let white = ColorRGBA { r: 1.0, g: 1.0, b: 1.0, a: 0.8 };
-    let margin_mesh = Marker { frame_locked: true, ..convert::triangle_marker(&p.surface.mesh, &robot_from_image, &frame, 0, "preview margin", 0, white, Some(&colours)) };
-    let swab_guidance = Marker { frame_locked: true, ..guidance_marker(base, &p.result.guidance, &robot_from_image, &frame) };
     let n = swab_robot.len();
-    let risk = margin_risk(&frame, stamp_ns, alpha, &p.surface, &p.metrics, &p.result, &[], p.total_s, n);
-    let entry = (n.min(u32::MAX as usize) as u32, p.result.registration.error_rms_at_tumor_mm, p.result.guidance.error_rms_mm, p.metrics.risk_upper_95, p.metrics.margin_volume_cm3, p.total_s);
-    tracing::debug!("preview: plan {:.2} s, surface {:.2} s", p.plan_s, p.surface_s);
-    Ok(PreviewOutputs { margin_mesh, risk, swab_guidance, entry })
+    let n32 = n.min(u32::MAX as usize) as u32;
+    let marked = |m: Marker| Marker { frame_locked: true, ..m };
+    match &p.of {
+        crate::preview::PreviewOf::Refused { reason } => Ok(PreviewOutputs { margin: None, swab_guidance: None, entry: (n32, f64::NAN, f64::NAN, f64::NAN, f64::NAN, p.total_s), note: Some(format!("no preview margin yet: {reason}")) }),
+        crate::preview::PreviewOf::SwabMore { nominal, guidance, error_rms_mm, limit_mm } => {
+            let robot_from_image = nominal.image_from_robot.inverse();
+            Ok(PreviewOutputs {
+                margin: None,
+                swab_guidance: Some(marked(guidance_marker(base, guidance, &robot_from_image, &frame))),
+                entry: (n32, f64::NAN, guidance.error_rms_mm, f64::NAN, f64::NAN, p.total_s),
+                note: Some(format!("no preview margin yet: the swab's {n} points leave {error_rms_mm:.1} mm RMS of registration error at the tumor (a margin needs at most {limit_mm:.1} mm); swab where ~/swab_guidance is bright")),
+            })
+        }
+        crate::preview::PreviewOf::Margin { result, surface, metrics } => {
+            let robot_from_image = result.nominal.image_from_robot.inverse();
+            let colours: Vec<ColorRGBA> = surface.thickness_mm.iter().map(|&t| convert::thickness_colour(t, 3.0)).collect();
+            let white = ColorRGBA { r: 1.0, g: 1.0, b: 1.0, a: 0.8 };
+            let margin_mesh = marked(convert::triangle_marker(&surface.mesh, &robot_from_image, &frame, 0, "preview margin", 0, white, Some(&colours)));
+            let risk = margin_risk(&frame, stamp_ns, alpha, surface, metrics, result, &[], p.total_s, n);
+            tracing::debug!("preview: plan {:.2} s, surface {:.2} s", p.plan_s, p.surface_s);
+            Ok(PreviewOutputs {
+                margin: Some((margin_mesh, risk)),
+                swab_guidance: Some(marked(guidance_marker(base, &result.guidance, &robot_from_image, &frame))),
+                entry: (n32, result.registration.error_rms_at_tumor_mm, result.guidance.error_rms_mm, metrics.risk_upper_95, metrics.margin_volume_cm3, p.total_s),
+                note: None,
+            })
+        }
+    }
 }
 
 /// The threads previews run on: as many as the machine has, at a lower priority (nice 10)
@@ -641,9 +680,14 @@ impl NodeCore {
         }
     }
 
+    /// The frame of the published outputs: `frame_id`, else the swab's.
+    fn job_frame(&self) -> String {
+        if self.params.frame_id.is_empty() { self.recorder.frame().unwrap_or(&self.last_frame).to_string() } else { self.params.frame_id.clone() }
+    }
+
     /// The computation asked of the swab as recorded: its points, tool axes and frames.
     fn job(&self, alpha: f64, nr: usize, methods: Methods, seed: u64, stamp_ns: i64, notes: Vec<String>) -> Job {
-        let frame = if self.params.frame_id.is_empty() { self.recorder.frame().unwrap_or(&self.last_frame).to_string() } else { self.params.frame_id.clone() };
+        let frame = self.job_frame();
         Job {
             swab_robot: self.recorder.points().to_vec(),
             swab_axes: self.recorder.tool_axes(),
@@ -680,7 +724,7 @@ impl NodeCore {
             return false;
         };
         let job = self.job(pv.alpha, pv.n_registrations as usize, Methods::Variable, self.params.seed, stamp_ns, Vec::new());
-        let progress = Arc::new(JobProgress::new(pv.alpha, Methods::Variable));
+        let progress = Arc::new(JobProgress::with_deadline(pv.alpha, Methods::Variable, PREVIEW_TIME_LIMIT_S));
         self.preview_progress = progress.clone();
         self.preview_points = n;
         self.preview_epoch = self.swab_epoch;
@@ -703,10 +747,14 @@ impl NodeCore {
         match r {
             Ok(out) if self.preview_epoch == self.swab_epoch && !self.preview_progress.is_cancelled() => {
                 let (n, err, predicted, upper, volume, t) = out.entry;
-                tracing::info!("preview from {n} swab points: error at the tumor {err:.3} mm RMS, risk bound {upper:.4} (alpha {}), {volume:.2} cm³, {t:.2} s", self.params.preview.alpha);
+                match &out.note {
+                    None => tracing::info!("preview from {n} swab points: error at the tumor {err:.3} mm RMS, risk bound {upper:.4} (alpha {}), {volume:.2} cm³, {t:.2} s", self.params.preview.alpha),
+                    Some(note) => tracing::info!("preview from {n} swab points ({t:.2} s): {note}"),
+                }
                 self.previews += 1;
+                let frame = self.job_frame();
                 let c = &mut self.convergence;
-                c.header = convert::header(&out.risk.header.frame_id, stamp_ns);
+                c.header = convert::header(&frame, stamp_ns);
                 c.swab_points.push(n);
                 c.error_rms_at_tumor_mm.push(err);
                 c.predicted_error_rms_mm.push(predicted);
@@ -716,6 +764,10 @@ impl NodeCore {
                 Some(out)
             }
             Ok(_) => None,
+            Err(_) if self.preview_progress.timed_out() && !self.preview_progress.cancel.load(Ordering::SeqCst) => {
+                tracing::info!("preview from {} swab points gave up after {PREVIEW_TIME_LIMIT_S} s; the next starts {} points on", self.preview_points, self.params.preview.every_points);
+                None
+            }
             Err(_) if self.preview_progress.is_cancelled() => None,
             Err(e) => {
                 tracing::warn!("preview from {} swab points failed: {e}", self.preview_points);
@@ -847,7 +899,7 @@ impl NodeCore {
         };
         // The final computation takes precedence: a running preview yields at once (it stops
         // at its next ensemble batch or growth iteration, on its own thread, and is dropped).
-        if self.preview_job.is_some() && !self.preview_progress.is_cancelled() {
+        if self.preview_job.is_some() && !self.preview_progress.cancel.load(Ordering::SeqCst) {
             self.preview_progress.cancel();
             let m = format!("the live preview from {} swab points yielded to this computation", self.preview_points);
             tracing::info!("{m}");
@@ -1259,12 +1311,12 @@ mod tests {
             got.push(wait_preview(&mut core).expect("a finished preview"));
         }
         for (out, n) in got.iter().zip([220u32, 400, swab.points_robot.len() as u32]) {
-            let r = &out.risk;
+            let (mesh, r) = out.margin.as_ref().unwrap_or_else(|| panic!("{n} points: {:?}", out.note));
             assert_eq!((r.swab_points, r.n_registrations, r.tolerance, r.method.as_str()), (n, 2000, 0.05, "variable"));
             assert!(r.overall_risk_upper <= 0.05 && r.structure_names.is_empty() && r.model_check == "model check: off", "{r:?}");
-            let pts = out.margin_mesh.points.len();
-            assert!(pts > 0 && pts.is_multiple_of(3) && out.margin_mesh.colors.len() == pts && r.vertex_thickness_mm.len() == pts);
-            assert!(out.margin_mesh.frame_locked && out.margin_mesh.ns == "preview margin" && out.swab_guidance.points.len() > 3000);
+            let pts = mesh.points.len();
+            assert!(pts > 0 && pts.is_multiple_of(3) && mesh.colors.len() == pts && r.vertex_thickness_mm.len() == pts);
+            assert!(mesh.frame_locked && mesh.ns == "preview margin" && out.swab_guidance.as_ref().is_some_and(|g| g.points.len() > 3000));
         }
         let c = &core.convergence;
         assert_eq!(c.swab_points, [220, 400, swab.points_robot.len() as u32]);
@@ -1274,5 +1326,31 @@ mod tests {
         assert!(e[2] < e[0] && c.predicted_error_rms_mm[2] < c.predicted_error_rms_mm[0], "the error at the tumor falls as the swab grows: {e:?}");
         core.clear_swab();
         assert_eq!((core.previews, core.convergence.swab_points.len()), (0, 0));
+    }
+
+    /// The shipped bag's swab is a trace: its first 100 and 200 points do not pin the pose down
+    /// near the tumor (their ensembles' errors there 9.9 and 3.4 mm RMS; grown, the second
+    /// took 43 s), and the preview says so (the error and the guidance, no margin) at once;
+    /// the whole swab gives a margin within the preview's α, its error below the limit.
+    #[test]
+    fn a_preview_of_a_short_stroke_shows_where_to_swab_instead_of_a_margin() {
+        let rec = recorded("phantom_swab");
+        let case = Case::phantom(&TumorPlacement::default(), 1, Config::default().surface.smoothing_iterations).unwrap();
+        let guess = simulate_swab(&case.surface, &SwabOptions::default(), 1).unwrap().initial_guess;
+        let base = PlanBase::new(case, guess, Config::default(), &[], None).unwrap();
+        let job = |n: usize| Job { swab_robot: rec.points()[..n].to_vec(), swab_axes: rec.tool_axes()[..n].to_vec(), alpha: 0.05, nr: 2000, methods: Methods::Variable, seed: 1, frame: "PSM1_base".into(), image_frame: "ct".into(), stamp_ns: 1, notes: Vec::new(), console_error_mm: 0.05 };
+        let limit = crate::preview::PREVIEW_MAX_ERROR_OF_PADDING * Config::default().grid.roi_padding_mm;
+        for n in [100, 200] {
+            let short = compute_preview(&base, job(n), &JobProgress::new(0.05, Methods::Variable)).unwrap();
+            assert!(short.margin.is_none() && short.note.as_ref().is_some_and(|m| m.contains("no preview margin yet")), "{n}: {:?}", short.note);
+            let note = short.note.clone().unwrap_or_default();
+            let stopped: f64 = note.split(" points leave ").nth(1).and_then(|r| r.split(' ').next()).and_then(|x| x.parse().ok()).unwrap_or(0.0);
+            assert!(stopped > limit, "{n}: {note}");
+            assert!(short.entry.0 == n as u32 && short.entry.1.is_nan() && short.swab_guidance.as_ref().is_some_and(|g| g.points.len() > 3000), "{n}: {:?}", short.entry);
+            assert!(short.entry.5 < PREVIEW_TIME_LIMIT_S, "{n}: {:?}", short.entry);
+        }
+        let all = compute_preview(&base, job(rec.points().len()), &JobProgress::new(0.05, Methods::Variable)).unwrap();
+        let (_, r) = all.margin.as_ref().expect("a margin from the whole swab");
+        assert!(r.overall_risk_upper <= 0.05 && all.entry.2 <= limit && all.note.is_none(), "{:?}", all.entry);
     }
 }
