@@ -142,7 +142,7 @@ fn time_preview(plan: &Plan) -> Result<BenchPreview> {
         alpha: PREVIEW_BENCH_ALPHA,
         total_s: p.total_s,
         first_s: first,
-        nominal_registration_s: t.nominal_registration_s + t.target_s,
+        nominal_registration_s: p.register_s,
         ensemble_s: t.ensemble_s,
         distance_fields_s: t.distance_fields_s,
         growth_s: t.growth_s.iter().map(|(_, s)| s).sum(),
@@ -384,6 +384,8 @@ pub fn run(config: Config, real_kidney: Option<(&Path, &str)>, write_outputs: bo
     }
     let outputs_s = t_out.elapsed().as_secs_f64();
     let end_to_end_s = t0.elapsed().as_secs_f64();
+    // The peak of the run itself, before the timings after it (the preview keeps its caches).
+    let peak_rss = peak_rss_mib();
     let (tool_clearance_us_per_sample, tool_clearance_samples) = time_clearance(&result, &config)?;
     let preview = Some(time_preview(&plan)?);
     let t = &result.timings;
@@ -418,7 +420,7 @@ pub fn run(config: Config, real_kidney: Option<(&Path, &str)>, write_outputs: bo
         preview,
         outputs_s,
         end_to_end_s,
-        peak_rss_mib: peak_rss_mib(),
+        peak_rss_mib: peak_rss,
         tool_clearance_us_per_sample,
         tool_clearance_samples,
         machine: machine(),

@@ -74,6 +74,8 @@ pub struct Preview {
     pub of: PreviewOf,
     /// Registration, ensemble and growth (s).
     pub plan_s: f64,
+    /// Of which the nominal registration (the target made once per case: not counted).
+    pub register_s: f64,
     /// The simplified, enclosing margin surface and its per-vertex values (s).
     pub surface_s: f64,
     pub total_s: f64,
@@ -104,14 +106,16 @@ pub fn run(case: &Case, swab: SwabSoFar, guess: Iso3, config: &Config, cache: &P
     let plan = Plan { case, swab_robot: swab.points.to_vec(), swab_axes: swab.axes.to_vec(), guess, config: config.clone(), truth: None };
     // Registered first: is the swab long enough for a margin yet?
     let (target, _) = plan.cached_target(&cache.run)?;
+    let t_reg = Instant::now();
     let nominal = match plan.global_starts().and_then(|starts| plan.register_from(target, &starts)) {
         Ok(n) => n,
         Err(crate::error::Error::Registration(e)) => {
             let total_s = start.elapsed().as_secs_f64();
-            return Ok(Preview { of: PreviewOf::Refused { reason: e.to_string() }, plan_s: total_s, surface_s: 0.0, total_s });
+            return Ok(Preview { of: PreviewOf::Refused { reason: e.to_string() }, plan_s: total_s, register_s: total_s, surface_s: 0.0, total_s });
         }
         Err(e) => return Err(e),
     };
+    let register_s = t_reg.elapsed().as_secs_f64();
     // σ: the configured noise or the fit's residual RMS, whichever is larger.
     let sigma = match config.ensemble.noise_sd_mm {
         crate::config::NoiseSd::Mm(v) => v.max(nominal.fit.rmse_mm),
@@ -122,13 +126,13 @@ pub fn run(case: &Case, swab: SwabSoFar, guess: Iso3, config: &Config, cache: &P
     if !(guidance.error_rms_mm <= limit_mm) {
         let total_s = start.elapsed().as_secs_f64();
         let error_rms_mm = guidance.error_rms_mm;
-        return Ok(Preview { of: PreviewOf::SwabMore { nominal, guidance, error_rms_mm, limit_mm }, plan_s: total_s, surface_s: 0.0, total_s });
+        return Ok(Preview { of: PreviewOf::SwabMore { nominal, guidance, error_rms_mm, limit_mm }, plan_s: total_s, register_s, surface_s: 0.0, total_s });
     }
     let nominal_pose = nominal.clone();
     let result = match plan.run_gated(progress, Some(&cache.run), Some(nominal), Some(limit_mm)) {
         Err(crate::error::Error::Margin(crate::error::MarginError::TooUncertain { error_rms_mm, .. })) => {
             let total_s = start.elapsed().as_secs_f64();
-            return Ok(Preview { of: PreviewOf::SwabMore { nominal: nominal_pose, guidance, error_rms_mm, limit_mm }, plan_s: total_s, surface_s: 0.0, total_s });
+            return Ok(Preview { of: PreviewOf::SwabMore { nominal: nominal_pose, guidance, error_rms_mm, limit_mm }, plan_s: total_s, register_s, surface_s: 0.0, total_s });
         }
         r => r?,
     };
@@ -146,7 +150,7 @@ pub fn run(case: &Case, swab: SwabSoFar, guess: Iso3, config: &Config, cache: &P
     let grown = result.margins.first().ok_or_else(none)?;
     let metrics = crate::report::metrics(&result.roi, grown, &surface);
     let surface_s = t.elapsed().as_secs_f64();
-    Ok(Preview { of: PreviewOf::Margin { result: Box::new(result), surface, metrics }, plan_s, surface_s, total_s: start.elapsed().as_secs_f64() })
+    Ok(Preview { of: PreviewOf::Margin { result: Box::new(result), surface, metrics }, plan_s, register_s, surface_s, total_s: start.elapsed().as_secs_f64() })
 }
 
 /// One preview of a growing swab, as `safemargin preview` reports it.
