@@ -517,6 +517,7 @@ pub struct PreviewSummary {
 /// the tumor, risk bound, volume and time), `preview.png` (the error against the swab points
 /// beside an axial slice with every preview margin, the tumor and the collecting system) and
 /// `preview-guidance.png` (where to swab next, after the first step).
+#[allow(clippy::too_many_arguments)]
 pub fn preview_replay(config: Config, case_seed: u64, every: usize, nr: usize, alpha: f64, out: &Path, overwrite: bool, command: &str) -> Result<PreviewSummary> {
     if every == 0 {
         return Err(crate::error::ConfigError::field("--every", every, "at least 1").into());
