@@ -595,16 +595,8 @@ pub fn explain_roi_edge(e: MarginError, ens: &Ensemble, probes: &[Point3]) -> Ma
 impl Plan {
     /// The registration target for the configured metric.
     pub fn target(&self) -> Result<(Box<dyn Target>, usize)> {
-        let reg = &self.config.registration;
-        Ok(match reg.icp.metric {
-            IcpMetric::PointToPoint => {
-                let keep = reg.target_points.resolve(self.case.surface.vertices.len());
-                let (p, n) = downsample_vertices(&self.case.surface, keep, self.config.seed);
-                let len = p.len();
-                (Box::new(PointTarget::new(p, n)?), len)
-            }
-            IcpMetric::PointToPlane => (Box::new(MeshTarget::new(&self.case.surface)?), self.case.surface.vertices.len()),
-        })
+        let (t, n) = self.target_shared()?;
+        Ok((t, n))
     }
 
     /// [`Plan::target`], shareable between threads (a [`RunCache`] keeps it).
