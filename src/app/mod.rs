@@ -508,7 +508,7 @@ pub struct PreviewSummary {
     pub n_registrations: usize,
     pub alpha: f64,
     pub limit_mm: f64,
-    pub steps: Vec<crate::preview::PreviewStep>,
+    pub steps: Vec<crate::report::PreviewStep>,
     pub out: PathBuf,
 }
 
@@ -540,10 +540,10 @@ pub fn preview_replay(config: Config, case_seed: u64, every: usize, nr: usize, a
     for &n in &counts {
         let p = crate::preview::run(&case, crate::preview::SwabSoFar { points: &swab.points_robot[..n], axes: &swab.tool_axes_robot[..n] }, swab.initial_guess, &config, &cache, &())?;
         let step = match &p.of {
-            crate::preview::PreviewOf::Refused { reason } => crate::preview::PreviewStep { swab_points: n, margin: false, error_rms_at_tumor_mm: None, predicted_error_rms_mm: f64::NAN, stopped_at_error_rms_mm: None, refused: Some(reason.clone()), overall_risk_upper: None, margin_volume_cm3: None, compute_s: p.total_s },
+            crate::preview::PreviewOf::Refused { reason } => crate::report::PreviewStep { swab_points: n, margin: false, error_rms_at_tumor_mm: None, predicted_error_rms_mm: f64::NAN, stopped_at_error_rms_mm: None, refused: Some(reason.clone()), overall_risk_upper: None, margin_volume_cm3: None, compute_s: p.total_s },
             crate::preview::PreviewOf::SwabMore { guidance, error_rms_mm, .. } => {
                 first_guidance.get_or_insert_with(|| guidance.clone());
-                crate::preview::PreviewStep { swab_points: n, margin: false, error_rms_at_tumor_mm: None, predicted_error_rms_mm: guidance.error_rms_mm, stopped_at_error_rms_mm: Some(*error_rms_mm), refused: None, overall_risk_upper: None, margin_volume_cm3: None, compute_s: p.total_s }
+                crate::report::PreviewStep { swab_points: n, margin: false, error_rms_at_tumor_mm: None, predicted_error_rms_mm: guidance.error_rms_mm, stopped_at_error_rms_mm: Some(*error_rms_mm), refused: None, overall_risk_upper: None, margin_volume_cm3: None, compute_s: p.total_s }
             }
             crate::preview::PreviewOf::Margin { result, metrics, .. } => {
                 first_guidance.get_or_insert_with(|| result.guidance.clone());
@@ -552,7 +552,7 @@ pub fn preview_replay(config: Config, case_seed: u64, every: usize, nr: usize, a
                 if roi_shown.is_none() {
                     roi_shown = Some((result.roi.geometry.clone(), result.roi.kidney.clone(), result.roi.segmented_tumor.clone()));
                 }
-                crate::preview::PreviewStep {
+                crate::report::PreviewStep {
                     swab_points: n,
                     margin: true,
                     error_rms_at_tumor_mm: Some(result.registration.error_rms_at_tumor_mm),

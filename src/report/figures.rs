@@ -292,7 +292,7 @@ pub fn guidance_png(path: &Path, surface: &crate::mesh::TriMesh, g: &crate::pipe
 /// right, an axial slice through `centre` with the kidney, the tumor, the structure at risk and
 /// every preview margin's outline, light (few points) to dark (the whole swab).
 #[allow(clippy::too_many_arguments)]
-pub fn preview_png(path: &Path, steps: &[crate::preview::PreviewStep], limit_mm: f64, geometry: &crate::volume::Geometry, kidney: &[u8], tumor: &[u8], structure: Option<&crate::volume::Mask>, margins: &[(usize, Vec<u8>)], centre: &Point3) -> Result<(), OutputError> {
+pub fn preview_png(path: &Path, steps: &[crate::report::PreviewStep], limit_mm: f64, geometry: &crate::volume::Geometry, kidney: &[u8], tumor: &[u8], structure: Option<&crate::volume::Mask>, margins: &[(usize, Vec<u8>)], centre: &Point3) -> Result<(), OutputError> {
     let text = fonts_available();
     let (w, h) = (PANEL * 2 + 60, PANEL + if text { 80 } else { 0 });
     let shade = |k: usize| {

@@ -866,3 +866,24 @@ mod tests {
         assert!(empty.thickness_mm.iter().all(|t| t.is_nan()));
     }
 }
+
+/// One preview of a growing swab, as `safemargin preview` reports it.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct PreviewStep {
+    pub swab_points: usize,
+    /// A margin was grown (else: the swab does not pin the pose down near the tumor yet).
+    pub margin: bool,
+    /// The ensemble's RMS error at the tumor centre (mm; NaN → null without a margin).
+    pub error_rms_at_tumor_mm: Option<f64>,
+    /// The linearised one, from the swab's information (the guidance map's; NaN → null when
+    /// the registration refused the swab).
+    pub predicted_error_rms_mm: f64,
+    /// Without a margin: the error that stopped it (the linearised one, or the ensemble's when
+    /// that passed).
+    pub stopped_at_error_rms_mm: Option<f64>,
+    /// Why the registration refused the swab so far, when it did.
+    pub refused: Option<String>,
+    pub overall_risk_upper: Option<f64>,
+    pub margin_volume_cm3: Option<f64>,
+    pub compute_s: f64,
+}
