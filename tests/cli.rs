@@ -520,3 +520,31 @@ fn sigkill_during_a_run_never_leaves_a_half_written_output() {
     let _ = child.wait();
     assert!(!fresh.exists(), "a run killed at 1.5 s left its output directory");
 }
+
+/// `safemargin preview`: the node's live preview replayed on the phantom's traced swab. The
+/// first strokes get no margin (the registration refused, or the error at the tumor above the
+/// limit), the whole swab one within the preview's α; the error at the tumor falls from the
+/// first margin to the last; the figures are written.
+#[test]
+fn preview_replays_the_live_preview_on_the_traced_swab() {
+    let d = tempfile::tempdir().unwrap();
+    let out = d.path().join("pv");
+    let o = run(&["preview", "--every", "125", "--out", out.to_str().unwrap(), "--json", "--quiet"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let s: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let steps = s["steps"].as_array().unwrap();
+    let points: Vec<u64> = steps.iter().map(|x| x["swab_points"].as_u64().unwrap()).collect();
+    assert_eq!(points, [125, 250, 375, 500, 553], "{s}");
+    assert_eq!(steps[0]["margin"], false, "125 points of one stroke: {}", steps[0]);
+    assert!(steps[0]["refused"].is_string() || steps[0]["stopped_at_error_rms_mm"].as_f64().unwrap() > s["limit_mm"].as_f64().unwrap(), "{}", steps[0]);
+    let margins: Vec<&serde_json::Value> = steps.iter().filter(|x| x["margin"] == true).collect();
+    assert!(margins.len() >= 2 && steps.last().unwrap()["margin"] == true, "{s}");
+    for m in &margins {
+        assert!(m["overall_risk_upper"].as_f64().unwrap() <= 0.05 && m["margin_volume_cm3"].as_f64().unwrap() > 0.0, "{m}");
+    }
+    let (first, last) = (margins[0]["error_rms_at_tumor_mm"].as_f64().unwrap(), margins.last().unwrap()["error_rms_at_tumor_mm"].as_f64().unwrap());
+    assert!(last < first, "the error at the tumor falls as the swab grows: {first} → {last}");
+    for f in ["preview.json", "preview.png", "preview-guidance.png"] {
+        assert!(std::fs::metadata(out.join(f)).is_ok_and(|m| m.len() > 1000), "{f}");
+    }
+}
