@@ -49,6 +49,7 @@ enum Command {
         /// Output directory (default `safemargin-preview`, replaced on each run).
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Seed of the phantom and its traced swab (--seed drives the ensembles).
         #[arg(long, default_value_t = 1)]
         case_seed: u64,
         /// New swab points between previews (the node's preview.every_points).
