@@ -30,6 +30,14 @@ from rclpy.parameter import Parameter
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL, history=HistoryPolicy.KEEP_LAST)
 
 
+T0 = time.monotonic()
+
+
+def say(what):
+    """Progress on stderr (a failed run's log then shows how far it got)."""
+    print(f"rclpy_console {time.monotonic() - T0:7.2f} s: {what}", file=sys.stderr, flush=True)
+
+
 def bag_messages(bag):
     """(log_time_ns, topic, raw CDR) of every message, in log-time order (mcap reader)."""
     from mcap.reader import make_reader
@@ -197,6 +205,7 @@ def main():
     for c in [compute, *clients.values()]:
         if not c.wait_for_service(timeout_sec=30.0):
             raise SystemExit(f"service {c.srv_name} not found")
+    say("the services are discovered")
     # Simulated time on /clock, as a simulator or a bag replay with --clock would.
     clock = dvrk.create_publisher(Clock, "/clock", QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE))
 
@@ -219,8 +228,11 @@ def main():
         end = time.monotonic() + timeout
         while not fut.done() and time.monotonic() < end:
             time.sleep(0.01)
+        if not fut.done():
+            raise SystemExit(f"no reply within {timeout} s")
         return fut.result()
 
+    say("the parameter services are discovered")
     names = list(wait(pc.list_parameters()).result.names)
     got = wait(pc.get_parameters(["risk_tolerance", "n_registrations", "method", "use_sim_time"]))
     sets = {}
@@ -234,6 +246,7 @@ def main():
         "set": sets,
         "after": [after.values[0].double_value, after.values[1].integer_value, after.values[2].string_value],
     }
+    say("parameters listed and set")
     # Wait until the node's subscription matched, then play the bag at 4x, raw CDR.
     end = time.monotonic() + 30
     while cp.get_subscription_count() == 0 and time.monotonic() < end:
@@ -248,6 +261,7 @@ def main():
             time.sleep(delay)
         (cp if topic == "/PSM1/measured_cp" else pedal).publish(raw)
         sent[topic] += 1
+    say("the bag is played")
     out["sent"] = sent
     time.sleep(1.0)
     for n in ["stop_swab", "start_swab", "stop_swab"]:
@@ -256,6 +270,7 @@ def main():
             time.sleep(0.01)
         out.setdefault("triggers", []).append([n, r.result().success, r.result().message])
     # Every field left at 0 / "": the node's parameters as set above (α 0.05, Nr 2000, variable).
+    say("triggers answered; calling ComputeMargin")
     req = ComputeMargin.Request()
     asked = time.monotonic()
     fut = compute.call_async(req)
@@ -296,11 +311,13 @@ def main():
     time.sleep(1.0)
     nearest_vertex_mm = min(math.dist(outside, p) for p in pts) * 1000.0
     out["clearance"] = {"samples": got_clear, "outside_nearest_tumor_vertex_mm": nearest_vertex_mm}
+    say("the early console and the clearance are done")
     late = Console("console_late", ns)
     joined = time.monotonic()
     ex.add_node(late)
     late.wait_for(["margin_mesh", "tumor_mesh", "overlay", "swab_guidance", "margin_risk", "registration", "swab", "status", "/tf_static"], 60.0)
     out["late"] = summary(late.decoded(), joined)
+    say("the late console is done; the action follows")
     out.update(action_checks(dvrk, ns, wait))
     print(json.dumps(out), flush=True)
     # Skip rclpy's teardown (it can abort while the executor's threads still spin).

@@ -16,3 +16,28 @@ node() { # node LOGNAME [extra ros args...]
   echo $!
 }
 result() { echo "RESULT $1 $2"; }
+# client LABEL NODELOG CMD…: run a client (its stdout is the result) with its stderr kept; on
+# failure print the node's log tail and then the client's own error, last, where a truncated
+# CI log still shows it.
+client() {
+  local label="$1" log="$2"; shift 2
+  local err="$work/$label.err"
+  if ! "$@" 2> "$err"; then
+    { echo "$label failed; the node's log ($log) ends:"; tail -15 "$work/$log.log"; echo "--- $label's stderr ends:"; tail -25 "$err"; } >&2
+    return 1
+  fi
+  cat "$err" >&2
+}
+# stop_nodes: SIGINT every node started so far and wait (≤ 15 s) until each has exited, so
+# that a node started next does not meet the old one's endpoints in discovery.
+stop_nodes() {
+  local p
+  for p in $(cat "$work/pids"); do kill -INT "$p" 2>/dev/null || true; done
+  for _ in $(seq 150); do
+    local alive=0
+    for p in $(cat "$work/pids"); do kill -0 "$p" 2>/dev/null && alive=1; done
+    [ "$alive" = 0 ] && return 0
+    sleep 0.1
+  done
+  echo "stop_nodes: a node still runs 15 s after SIGINT" >&2
+}

@@ -8,17 +8,16 @@ sleep 1
 # The console's FastDDS profile (bench/delivery.sh also measures without it: none).
 profile="${SAFEMARGIN_FASTDDS_PROFILE:-$root/config/fastdds_console.xml}"
 if [ "$profile" = none ]; then unset FASTRTPS_DEFAULT_PROFILES_FILE; else export FASTRTPS_DEFAULT_PROFILES_FILE="$profile"; fi
-out="$(timeout 400 "$run" python "$root/tests/interop/rclpy_console.py" "$root/bags/phantom_swab" /safemargin)" \
-  || { echo "rclpy console failed" >&2; tail -30 "$work/n.log" >&2; exit 1; }
+out="$(client "rclpy console" n timeout 400 "$run" python "$root/tests/interop/rclpy_console.py" "$root/bags/phantom_swab" /safemargin)"
 result rclpy "$out"
 grep -E "console meshes|computed|margin" "$work/n.log" | tail -3 >&2 || true
 # The same graph with a swab the model does not explain (bags/phantom_swab_deformed: the
 # kidney deformed by 2 mm between CT and swab): the verdict reaches rclpy too. A fresh node
-# with its own journal, so that nothing of the first swab is resumed.
-for p in $(cat "$work/pids"); do kill -INT "$p" 2>/dev/null || true; done
-sleep 2
+# with its own journal, so that nothing of the first swab is resumed, on a domain of its own,
+# so that no participant of the first graph lingers in its discovery.
+stop_nodes
+export ROS_DOMAIN_ID=7
 node n2 -p gate_topic:=/console/coag -p use_sim_time:=true -p journal_dir:="$work/journal-deformed" >/dev/null
 sleep 1
-out="$(timeout 400 "$run" python "$root/tests/interop/rclpy_console.py" "$root/bags/phantom_swab_deformed" /safemargin)" \
-  || { echo "rclpy console (deformed bag) failed" >&2; tail -30 "$work/n2.log" >&2; exit 1; }
+out="$(client "rclpy console (deformed bag)" n2 timeout 400 "$run" python "$root/tests/interop/rclpy_console.py" "$root/bags/phantom_swab_deformed" /safemargin)"
 result rclpy_deformed "$out"
