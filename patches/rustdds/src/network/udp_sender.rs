@@ -38,9 +38,39 @@ pub struct UDPSender {
   // sent immediately. Drained on write readiness by `flush_control`.
   // (see src/rtps/nonblocking_transmit_design.md)
   control_queues: RefCell<HashMap<SocketId, ControlQueue>>,
+
+  // safemargin patch: the participant-wide pacing budget of fragmented user data
+  // (PACE_BYTES_PER_WINDOW per PACE_WINDOW, see `pace`).
+  pacer: RefCell<Pacer>,
+}
+
+// Bytes charged in the current pacing window, and when that window began.
+#[derive(Debug)]
+struct Pacer {
+  window_start: std::time::Instant,
+  bytes: usize,
 }
 
 impl UDPSender {
+  /// safemargin patch: charge `bytes` of a fragmented user sample to the pacing
+  /// budget. `Ok` when it may go out now; `Err(when)` when this window's budget is
+  /// spent, with the start of the next window. A window's first datagram is always
+  /// admitted, so any datagram size makes progress.
+  pub fn pace(&self, bytes: usize) -> Result<(), std::time::Instant> {
+    use crate::rtps::constant::{PACE_BYTES_PER_WINDOW, PACE_WINDOW};
+    let now = std::time::Instant::now();
+    let mut p = self.pacer.borrow_mut();
+    if now >= p.window_start + PACE_WINDOW {
+      p.window_start = now;
+      p.bytes = 0;
+    }
+    if p.bytes > 0 && p.bytes + bytes > PACE_BYTES_PER_WINDOW {
+      return Err(p.window_start + PACE_WINDOW);
+    }
+    p.bytes += bytes;
+    Ok(())
+  }
+
   #[cfg(test)]
   pub fn new(sender_port: u16) -> io::Result<Self> {
     Self::new_with_networks(sender_port, None, 0)
@@ -160,6 +190,10 @@ impl UDPSender {
       unicast_socket,
       multicast_sockets,
       control_queues: RefCell::new(HashMap::new()),
+      pacer: RefCell::new(Pacer {
+        window_start: std::time::Instant::now(),
+        bytes: 0,
+      }),
     };
     info!("UDPSender::new() --> {sender:?}");
     Ok(sender)

@@ -40,8 +40,22 @@ pub const REPAIR_INTERVAL_MAX: Duration = Duration::from_millis(100);
 pub const REPAIR_BATCH_MAX_BYTES: usize = 8192;
 
 // Most DATAFRAG fragments one SendRepairFrags round sends to one reader (safemargin patch:
-// 8 upstream, i.e. 2 kB of FRAGMENT_SIZE fragments per round).
-pub const REPAIR_FRAGS_PER_ROUND: usize = 128;
+// 8 upstream, i.e. 2 kB of FRAGMENT_SIZE fragments per round; 256 is as many as one
+// NACK_FRAG can ask for). The participant-wide pacing below bounds the bytes.
+pub const REPAIR_FRAGS_PER_ROUND: usize = 256;
+
+// safemargin patch (patches/README.md): pacing of fragmented user data. A
+// megabyte-sized sample sent in one burst overflows a receiver's UDP buffer
+// (212 kB, Linux's default, which FastDDS keeps by default) and most of it is
+// dropped and repaired round by round. Every DATAFRAG datagram of a user
+// writer, pushed or repaired, is charged to one participant-wide budget of
+// PACE_BYTES_PER_WINDOW bytes per PACE_WINDOW (64 MB/s); a writer over the
+// budget resumes on a timer at the next window. Such datagrams are at most
+// PACED_DATAGRAM_MAX bytes, so a window's burst is a handful of datagrams whose
+// kernel accounting (truesize) stays well inside the receiver's buffer.
+pub const PACE_WINDOW: Duration = Duration::from_millis(1);
+pub const PACE_BYTES_PER_WINDOW: usize = 64 * 1024;
+pub const PACED_DATAGRAM_MAX: usize = 16 * 1024 - 512;
 
 // Periodic HEARTBEAT period for reliable Writers. The period is adaptive: while
 // some matched reader is behind (has unacknowledged samples), heartbeats are

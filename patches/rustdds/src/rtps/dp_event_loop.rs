@@ -515,6 +515,12 @@ impl DPEventLoop {
         DpTimerEvent::Writer { entity_id, event } => {
           if let Some(writer) = self.writers.get_mut(&entity_id) {
             writer.handle_timed_event(event);
+            // safemargin patch: a paced push resumed by its timer may meet a full
+            // socket; queue the writer for write readiness as after a doorbell.
+            let blocked = writer.take_blocked_sockets();
+            for sid in blocked {
+              self.mark_writer_willing(sid, entity_id);
+            }
           } else if !preparing_to_stop {
             trace!("Timed event for unknown writer {entity_id:?}");
           }

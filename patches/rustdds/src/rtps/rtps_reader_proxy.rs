@@ -571,6 +571,27 @@ impl RtpsReaderProxy {
     }
   }
 
+  // safemargin patch: request every fragment 1..=num_frags of a sample, so that
+  // a fragmented repair goes out through the paced fragment repair path.
+  pub fn mark_all_frags_requested(&mut self, seq_num: SequenceNumber, num_frags: u32) {
+    let n = num_frags as usize;
+    let req_set = self
+      .frags_requested
+      .entry(seq_num)
+      .or_insert_with(|| BitVec::with_capacity(n));
+    if req_set.len() < n {
+      req_set.grow(n - req_set.len(), false);
+    }
+    for idx in 0..n {
+      req_set.set(idx, true);
+    }
+  }
+
+  // safemargin patch: whether some fragment of this sample is still requested.
+  pub fn frags_pending(&self, seq_num: SequenceNumber) -> bool {
+    self.frags_requested.contains_key(&seq_num)
+  }
+
   // This just removes the FragmentNumber entry from the set.
   pub fn mark_frag_sent(&mut self, seq_num: SequenceNumber, frag_num: &FragmentNumber) {
     let mut frag_map_emptied = false;

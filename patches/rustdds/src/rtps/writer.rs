@@ -28,7 +28,7 @@ use crate::{
   polling::SharedTimer,
   rtps::{
     constant::{
-      DEFAULT_WRITER_MAX_SAMPLES, FALLBACK_MAX_AGGREGATED_DATAGRAM_SIZE, FRAGMENT_SIZE,
+      DEFAULT_WRITER_MAX_SAMPLES, FALLBACK_MAX_AGGREGATED_DATAGRAM_SIZE, FRAGMENT_SIZE, PACED_DATAGRAM_MAX,
       HEARTBEAT_PERIOD_FAST, HEARTBEAT_PERIOD_SLOW, HEARTBEAT_SUBMESSAGE_SERIALIZED_SIZE,
       NACK_RESPONSE_DELAY, NACK_SUPPRESSION_DURATION, REPAIR_BATCH_MAX_BYTES,
       REPAIR_INTERVAL_DEFAULT, REPAIR_INTERVAL_MAX, REPAIR_INTERVAL_MIN,
@@ -108,6 +108,12 @@ pub(crate) enum SendProgress {
     cursor: SampleCursor,
     blocked: BTreeSet<SocketId>,
   },
+  /// safemargin patch: the participant's pacing budget is spent (UDPSender::pace).
+  /// `cursor` is where to resume, at `at` (the next pacing window).
+  Paced {
+    cursor: SampleCursor,
+    at: std::time::Instant,
+  },
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -116,6 +122,8 @@ pub(crate) enum TimedEvent {
   CacheCleaning,
   SendRepairData { to_reader: GUID },
   SendRepairFrags { to_reader: GUID },
+  /// safemargin patch: resume a push that the pacing budget stopped.
+  ResumePush,
 }
 
 // This is used to construct an actual Writer.
@@ -250,6 +258,8 @@ pub(crate) struct Writer {
   /// WouldBlock. Drained by the event loop, which enqueues this writer on those
   /// sockets' round-robin queues and arms write readiness.
   blocked_sockets: BTreeSet<SocketId>,
+  // safemargin patch: a ResumePush timer is pending (a paced push waits for it).
+  resume_push_scheduled: bool,
 
   /// Contains timer that needs to be set to timeout with duration of
   /// self.heartbeat_period timed_event_handler sends notification when timer
@@ -357,6 +367,7 @@ impl Writer {
       last_sent: SequenceNumber::zero(),
       sample_cursor: SampleCursor::Fresh,
       blocked_sockets: BTreeSet::new(),
+      resume_push_scheduled: false,
       timed_event_timer,
       like_stateless: i.like_stateless,
       qos_policies: i.qos_policies,
@@ -541,6 +552,10 @@ impl Writer {
           self.schedule_repair_frags(reader_guid, self.repair_interval());
         }
       } // SendRepairFrags
+      TimedEvent::ResumePush => {
+        self.resume_push_scheduled = false;
+        self.process_pending();
+      }
     } // match
   } // fn
 
@@ -888,6 +903,20 @@ impl Writer {
             self.send_buffer.set_sent_frontier(sequence_number);
             self.mark_change_sent_to_all_readers(sequence_number);
           }
+          SendProgress::Paced { cursor, at } => {
+            // Over the pacing budget: stop at this fragment and resume on a timer at
+            // the next window (no socket is blocked, so write readiness would not
+            // wake us).
+            self.sample_cursor = cursor;
+            if !self.resume_push_scheduled {
+              self.resume_push_scheduled = true;
+              self.schedule_timed_event(
+                at.saturating_duration_since(std::time::Instant::now()),
+                TimedEvent::ResumePush,
+              );
+            }
+            return;
+          }
           SendProgress::Blocked { cursor, blocked } => {
             // Reliable writers always back-pressure. Best-effort writers only if
             // this sample opted in via `best_effort_may_block`; otherwise the
@@ -1008,10 +1037,26 @@ impl Writer {
     let messages_to_send =
       FragmentationIter::new_resume(self, cc, target_reader_opt, send_also_heartbeat, cursor);
     let fragmentation_needed = messages_to_send.fragmentation_needed();
+    // safemargin patch: fragment datagrams of a user writer's push are paced
+    // (UDPSender::pace), each charged at the most a paced datagram holds.
+    let paced = fragmentation_needed
+      && class == TrafficClass::Bulk
+      && !self.my_guid.entity_id.kind().is_built_in();
 
     // Send the messages, either to all readers or just one, stopping at the
     // first message that a socket could not accept.
     for (resume_cursor, msg) in messages_to_send {
+      if paced && matches!(resume_cursor, SampleCursor::Frag(_)) {
+        if let Err(at) = self.udp_sender.pace(PACED_DATAGRAM_MAX) {
+          return (
+            fragmentation_needed,
+            SendProgress::Paced {
+              cursor: resume_cursor,
+              at,
+            },
+          );
+        }
+      }
       let blocked = match target_reader_opt {
         None => self.send_message_to_readers(
           DeliveryMode::Multicast,
@@ -1368,6 +1413,7 @@ impl Writer {
       // reader_proxy back. This technique ensures that all return paths lead to
       // re-insertion.
       self.handle_repair_data_send_worker(&mut reader_proxy);
+      let frags_requested = reader_proxy.repair_frags_requested();
       // insert reader back
       if let Some(rp) = self
         .readers
@@ -1375,6 +1421,10 @@ impl Writer {
       {
         // This should really not happen.
         error!("Reader proxy was duplicated somehow??? {rp:?}");
+      }
+      // safemargin patch: fragmented samples of this round go out as fragment repair.
+      if frags_requested {
+        self.schedule_repair_frags(to_reader, std::time::Duration::ZERO);
       }
     }
   }
@@ -1496,10 +1546,25 @@ impl Writer {
         // Keep the order: whatever is packed so far goes first.
         self.flush_repair_datagram(&mut datagram, reader_proxy);
         ts_active = false;
-        // This emits the whole sample, including every fragment when it does
-        // not fit one datagram. A later NACK_FRAG is what arms SendRepairFrags.
-        self.send_cache_change(&cc, false, Some(reader_proxy));
-        round_bytes += payload_size + DATA_SUBMESSAGE_OVERHEAD;
+        if payload_size > self.max_unfragmented_serialized_payload(Some(reader_proxy))
+          && !self.my_guid.entity_id.kind().is_built_in()
+        {
+          // safemargin patch: a fragmented user sample is repaired through the
+          // fragment repair path (every fragment requested), which is paced, rather
+          // than in one burst (handle_repair_data_send arms SendRepairFrags).
+          // A sample whose fragments are still going out is not requested again
+          // (an ACKNACK that asks for it meanwhile would duplicate the transfer).
+          if !reader_proxy.frags_pending(unsent_sn) {
+            let (num_frags, _) = self.num_frags_and_frag_size(payload_size);
+            reader_proxy.mark_all_frags_requested(unsent_sn, num_frags);
+          }
+          round_bytes += DATA_SUBMESSAGE_OVERHEAD;
+        } else {
+          // This emits the whole sample, including every fragment when it does
+          // not fit one datagram. A later NACK_FRAG is what arms SendRepairFrags.
+          self.send_cache_change(&cc, false, Some(reader_proxy));
+          round_bytes += payload_size + DATA_SUBMESSAGE_OVERHEAD;
+        }
       } else {
         let source_timestamp = cc.write_options.source_timestamp();
         let mut data = MessageBuilder::new();
@@ -1583,77 +1648,113 @@ impl Writer {
                                          * set of reader proxies */
   ) {
     // Decide the (max) number of frags to be sent.
-    // safemargin patch (patches/README.md): 8 fragments of FRAGMENT_SIZE (256 B) per round
-    // repaired what a FastDDS reader with its default 212 kB socket buffer lost of a
-    // megabyte-sized sample at 2 kB per round, i.e. seconds per mesh; REPAIR_FRAGS_PER_ROUND
-    // fragments (32 kB) per round take a fraction of a second.
+    // safemargin patch (patches/README.md): upstream sends 8 fragments of FRAGMENT_SIZE
+    // (256 B) per round, one fragment per datagram, which repaired what a FastDDS reader
+    // with its default 212 kB socket buffer lost of a megabyte-sized sample at 2 kB per
+    // round, i.e. seconds per mesh. Here a round sends up to REPAIR_FRAGS_PER_ROUND,
+    // contiguous requested fragments packed into one DATAFRAG submessage per datagram
+    // (at most PACED_DATAGRAM_MAX), within the participant's pacing budget: a round
+    // the budget stops leaves the rest requested for the next round.
     let max_send_count = crate::rtps::constant::REPAIR_FRAGS_PER_ROUND;
-
     let reader_guid = reader_proxy.remote_reader_guid;
+    let paced = !self.my_guid.entity_id.kind().is_built_in();
+    let requested: Vec<(SequenceNumber, FragmentNumber)> = reader_proxy
+      .frags_requested_iterator()
+      .take(max_send_count)
+      .collect();
 
-    // Get (an iterator to) frags requested but not yet sent
-    // reader_proxy.
-    // Iterate over frags to be sent
-    for (seq_num, frag_num) in reader_proxy.frags_requested_iterator().take(max_send_count) {
-      // Sanity check request
-      // ^^^ TODO
-
-      if let Some(cache_change) = self.send_buffer.get_by_sn(seq_num) {
-        // If the data is meant for a single reader only, make sure it is the one we're
-        // about to send frags to.
-        if let Some(single_reader_guid) = cache_change.write_options.to_single_reader() {
-          if single_reader_guid != reader_guid {
-            error!(
-              "We were asked to send datafrags meant for the reader {single_reader_guid:?} to a \
-               different reader {reader_guid:?}. Not gonna happen."
-            );
-            return;
-          }
-        }
-
-        // Generate datafrag message
-        let mut message_builder = MessageBuilder::new();
-        if let Some(src_ts) = cache_change.write_options.source_timestamp() {
-          message_builder = message_builder.ts_msg(self.endianness, Some(src_ts));
-        }
-
-        let fragment_size: u32 = FRAGMENT_SIZE as u32;
-        let data_size: u32 = cache_change.data_value.payload_size() as u32; // TODO: overflow check
-
-        message_builder = message_builder.data_frag_msg(
-          &cache_change,
-          reader_guid.entity_id, // reader
-          self.my_guid,          // writer
-          frag_num,
-          // Repair responds to specifically-NACKed fragment numbers (possibly
-          // non-contiguous), so retransmit one fragment per submessage.
-          1,
-          fragment_size as u16, // TODO: overflow check
-          data_size,
-          self.endianness,
-          self.security_plugins.as_ref(),
-        );
-
-        // Repair frags are a reliability action (response to a NACK_FRAG), so
-        // they must actually reach the reader. Use the never-dropped `Control`
-        // queue: dropping repair on WouldBlock livelocks under sustained send
-        // congestion (reader re-NACKs, retransmit dropped again, forever).
-        let _blocked = self.send_message_to_readers(
-          DeliveryMode::Unicast,
-          message_builder.add_header_and_build(self.my_guid.prefix),
-          &mut std::iter::once(&*reader_proxy),
-          TrafficClass::Control,
-        );
-      } else {
+    let mut i = 0;
+    while i < requested.len() {
+      let (seq_num, first) = requested[i];
+      let Some(cache_change) = self.send_buffer.get_by_sn(seq_num) else {
         error!(
           "handle_repair_frags_send_worker: {:?} missing from send buffer. topic={:?}",
           seq_num, self.my_topic_name
         );
         // TODO: Should we send a GAP message then?
+        for (s, f) in &requested[i..] {
+          reader_proxy.mark_frag_sent(*s, f);
+        }
+        return;
+      };
+      // If the data is meant for a single reader only, make sure it is the one we're
+      // about to send frags to.
+      if let Some(single_reader_guid) = cache_change.write_options.to_single_reader() {
+        if single_reader_guid != reader_guid {
+          error!(
+            "We were asked to send datafrags meant for the reader {single_reader_guid:?} to a \
+             different reader {reader_guid:?}. Not gonna happen."
+          );
+          return;
+        }
       }
 
-      reader_proxy.mark_frag_sent(seq_num, &frag_num);
-    } // for
+      let data_size = cache_change.data_value.payload_size();
+      let (num_frags, fragment_size) = self.num_frags_and_frag_size(data_size);
+      let first_u32 = u32::from(first);
+      if first_u32 == 0 || first_u32 > num_frags {
+        // A request for a fragment this sample does not have.
+        reader_proxy.mark_frag_sent(seq_num, &first);
+        i += 1;
+        continue;
+      }
+      // The run of contiguous requested fragments from `first`.
+      let mut run = 1;
+      while i + run < requested.len()
+        && requested[i + run].0 == seq_num
+        && u32::from(requested[i + run].1) == first_u32 + run as u32
+      {
+        run += 1;
+      }
+
+      let mut message_builder = MessageBuilder::new();
+      if let Some(src_ts) = cache_change.write_options.source_timestamp() {
+        message_builder = message_builder.ts_msg(self.endianness, Some(src_ts));
+      }
+      let budget = reader_proxy
+        .max_datagram_payload()
+        .min(PACED_DATAGRAM_MAX);
+      let k = frags_per_datafrag(
+        message_builder.len_serialized(),
+        budget,
+        first_u32,
+        num_frags,
+        fragment_size,
+        data_size,
+      )
+      .min(run as u32);
+      if paced && self.udp_sender.pace(k as usize * usize::from(fragment_size)).is_err() {
+        // The budget is spent: the rest stays requested; the caller schedules the
+        // next round.
+        return;
+      }
+      message_builder = message_builder.data_frag_msg(
+        &cache_change,
+        reader_guid.entity_id, // reader
+        self.my_guid,          // writer
+        first,
+        k as u16,
+        fragment_size,
+        data_size as u32, // TODO: overflow check
+        self.endianness,
+        self.security_plugins.as_ref(),
+      );
+
+      // Repair frags are a reliability action (response to a NACK_FRAG), so
+      // they must actually reach the reader. Use the never-dropped `Control`
+      // queue: dropping repair on WouldBlock livelocks under sustained send
+      // congestion (reader re-NACKs, retransmit dropped again, forever).
+      let _blocked = self.send_message_to_readers(
+        DeliveryMode::Unicast,
+        message_builder.add_header_and_build(self.my_guid.prefix),
+        &mut std::iter::once(&*reader_proxy),
+        TrafficClass::Control,
+      );
+      for (s, f) in &requested[i..i + k as usize] {
+        reader_proxy.mark_frag_sent(*s, f);
+      }
+      i += k as usize;
+    }
   } // fn
 
   /// Removes permanently cacheChanges from DDSCache.
@@ -2461,7 +2562,10 @@ impl<'a> Iterator for FragmentationIter<'a> {
               // Per-peer datagram budget: the destination reader's path-MTU
               // budget for a directed send, or the writer-wide minimum (over all
               // matched readers) for a multicast-to-all send.
-              let budget = writer.datagram_budget(target_reader_opt);
+              // safemargin patch: at most PACED_DATAGRAM_MAX per datagram.
+              let budget = writer
+                .datagram_budget(target_reader_opt)
+                .min(PACED_DATAGRAM_MAX);
               // How many contiguous fragments (starting at `start`) fit in one
               // DATAFRAG submessage within the remaining datagram budget. Fragment
               // *size* is constant (RTPS rule); only the *count* per submessage
@@ -2904,7 +3008,7 @@ mod tests {
               let to_reader = match event {
                 TimedEvent::SendRepairData { to_reader }
                 | TimedEvent::SendRepairFrags { to_reader } => Some(to_reader),
-                TimedEvent::Heartbeat | TimedEvent::CacheCleaning => None,
+                TimedEvent::Heartbeat | TimedEvent::CacheCleaning | TimedEvent::ResumePush => None,
               };
               if to_reader == Some(self.reader_guid) {
                 found.push(event);
