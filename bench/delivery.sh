@@ -33,7 +33,7 @@ done
 python3 - "$out" "$runs" "$profiles" "${KEEP:-}" "$root" <<'PY'
 import json, subprocess, sys
 out, runs, profiles, keep, root = sys.argv[1], int(sys.argv[2]), sys.argv[3].split(), sys.argv[4], sys.argv[5]
-topics = ["registration", "margin_risk", "margin_mesh", "tumor_mesh", "overlay"]
+topics = ["registration", "margin_risk", "margin_mesh", "tumor_mesh", "overlay", "swab_guidance"]
 print(f"| console profile | console | " + " | ".join(f"`~/{t}` s" for t in topics) + " |")
 print("|---|---|" + "---|" * len(topics))
 cancels = []
