@@ -745,13 +745,18 @@ impl Plan {
         let (ensemble, grid_calibration) = match &grid {
             Some(g) => {
                 let built = t.elapsed().as_secs_f64();
-                let raw = ensemble::run(&swab_image, g, &opts, icp, nominal.fit.rmse_mm, seed, true, Some(&tick))?;
-                let gridded = t.elapsed().as_secs_f64();
-                let exact = match calibration {
-                    0 => Ensemble::default(),
-                    m => ensemble::run(&swab_image, target, &EnsembleOptions { n_registrations: m, ..opts.clone() }, icp, nominal.fit.rmse_mm, seed, true, Some(&tick))?,
-                };
-                tracing::debug!("ensemble: grid built in {built:.3} s ({} cells), {} members on it {:.3} s, {calibration} exact {:.3} s", g.cells(), opts.n_registrations, gridded - built, t.elapsed().as_secs_f64() - gridded);
+                // The grid members and their exact twins side by side: the twins are a few
+                // batches of LOCKSTEP members, which alone would leave cores idle (the
+                // members do not depend on the schedule).
+                let (raw, exact) = rayon::join(
+                    || ensemble::run(&swab_image, g, &opts, icp, nominal.fit.rmse_mm, seed, true, Some(&tick)),
+                    || match calibration {
+                        0 => Ok(Ensemble::default()),
+                        m => ensemble::run(&swab_image, target, &EnsembleOptions { n_registrations: m, ..opts.clone() }, icp, nominal.fit.rmse_mm, seed, true, Some(&tick)),
+                    },
+                );
+                let (raw, exact) = (raw?, exact?);
+                tracing::debug!("ensemble: grid built in {built:.3} s ({} cells), {} members on it and {calibration} exact {:.3} s", g.cells(), opts.n_registrations, t.elapsed().as_secs_f64() - built);
                 let (e, c) = ensemble::calibrate(&raw, &exact, seed, &self.case.tumor_probe_points());
                 (e, Some(c))
             }

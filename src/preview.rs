@@ -7,7 +7,7 @@
 //! more. What it shows still encloses what it scored, and its risk is the one-sided bound at
 //! its own α.
 
-use std::sync::OnceLock;
+use std::sync::{Mutex, OnceLock};
 use std::time::Instant;
 
 use crate::config::{Config, Methods};
@@ -19,9 +19,11 @@ use crate::registration::target::MeshTarget;
 use crate::report::MarginMetrics;
 
 /// Exact registrations calibrating a preview's distance-grid ensemble (a plan's default is
-/// 250): enough to correct the grid's under-reporting at the preview's looser α, at a fifth
-/// of the cost.
-pub const PREVIEW_CALIBRATION: usize = 50;
+/// 250): one lockstep batch, registered beside the grid members. They carry the grid's bias
+/// and its missing spread (the exact-minus-grid difference at the tumor, about 0.07 mm RMS
+/// against a 0.3 mm spread on the phantom, i.e. some 5 % of the variance) back into every
+/// member, which 32 differences resample as well as 50 did, at the preview's looser α.
+pub const PREVIEW_CALIBRATION: usize = 32;
 
 /// How far (mm) the preview's margin mesh may depart from the voxels' smoothed surface before
 /// it is made to enclose them again: a preview is refreshed every second or so, and its bytes
@@ -83,11 +85,25 @@ pub struct Preview {
 
 /// What every preview of one case shares, made by the first preview: the registration
 /// target, working grid and ensemble distance grid ([`RunCache`]), and the tumor surface of
-/// the working grid (for the margin's thickness).
+/// the working grid (for the margin's thickness); and the pose the last preview of this swab
+/// registered.
 #[derive(Default)]
 pub struct PreviewCache {
     run: RunCache,
     tumor: OnceLock<MeshTarget>,
+    pose: Mutex<Option<Iso3>>,
+}
+
+impl PreviewCache {
+    /// Forget the last preview's pose (a new swab, or one split at a camera motion, starts
+    /// from the global search again).
+    pub fn forget_pose(&self) {
+        *self.pose.lock().unwrap_or_else(|e| e.into_inner()) = None;
+    }
+
+    fn last_pose(&self) -> Option<Iso3> {
+        *self.pose.lock().unwrap_or_else(|e| e.into_inner())
+    }
 }
 
 /// A swab as far as it goes: points and tool axes (robot frame, mm; axes empty when some
@@ -107,8 +123,21 @@ pub fn run(case: &Case, swab: SwabSoFar, guess: Iso3, config: &Config, cache: &P
     // Registered first: is the swab long enough for a margin yet?
     let (target, _) = plan.cached_target(&cache.run)?;
     let t_reg = Instant::now();
-    let nominal = match plan.global_starts().and_then(|starts| plan.register_from(target, &starts)) {
-        Ok(n) => n,
+    // The swab grows between previews: the last preview's pose is the start the global
+    // search would look for (the multi-start around the guess still runs, and still finds
+    // rival fits).
+    let starts = match cache.last_pose() {
+        Some(pose) => Ok(vec![pose]),
+        None => plan.global_starts(),
+    };
+    let nominal = match starts.and_then(|starts| plan.register_from(target, &starts)) {
+        Ok(n) => {
+            // Not from a preview cancelled by a new swab (which forgot the pose already).
+            if !progress.cancelled() {
+                *cache.pose.lock().unwrap_or_else(|e| e.into_inner()) = Some(n.image_from_robot);
+            }
+            n
+        }
         Err(crate::error::Error::Registration(e)) => {
             let total_s = start.elapsed().as_secs_f64();
             return Ok(Preview { of: PreviewOf::Refused { reason: e.to_string() }, plan_s: total_s, register_s: total_s, surface_s: 0.0, total_s });
@@ -151,4 +180,42 @@ pub fn run(case: &Case, swab: SwabSoFar, guess: Iso3, config: &Config, cache: &P
     let metrics = crate::report::metrics(&result.roi, grown, &surface);
     let surface_s = t.elapsed().as_secs_f64();
     Ok(Preview { of: PreviewOf::Margin { result: Box::new(result), surface, metrics }, plan_s, register_s, surface_s, total_s: start.elapsed().as_secs_f64() })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::phantom::{simulate_swab, SwabOptions, TumorPlacement};
+
+    /// A preview that starts from the last preview's pose (no global search) registers the
+    /// same pose as one that searched; the pose is kept only after a registration, and
+    /// `forget_pose` makes the next preview search again.
+    #[test]
+    fn a_preview_from_the_last_pose_registers_as_one_that_searched() {
+        let case = Case::phantom(&TumorPlacement::default(), 1, Config::default().surface.smoothing_iterations).unwrap();
+        let swab = simulate_swab(&case.surface, &SwabOptions::default(), 1).unwrap();
+        let config = preview_config(&Config::default(), 0.05, 400, 1).unwrap();
+        let cache = PreviewCache::default();
+        let n = swab.points_robot.len();
+        let preview = |k: usize| run(&case, SwabSoFar { points: &swab.points_robot[..k], axes: &swab.tool_axes_robot[..k] }, swab.initial_guess, &config, &cache, &()).unwrap();
+        let pose = |p: &Preview| match &p.of {
+            PreviewOf::Margin { result, .. } => Some(result.nominal.image_from_robot),
+            PreviewOf::SwabMore { nominal, .. } => Some(nominal.image_from_robot),
+            PreviewOf::Refused { .. } => None,
+        };
+        assert!(cache.last_pose().is_none());
+        let first = preview(2 * n / 3);
+        assert_eq!(cache.last_pose(), pose(&first), "kept after a registration");
+        assert!(cache.last_pose().is_some());
+        let warm = pose(&preview(n)).expect("registered from the last pose");
+        cache.forget_pose();
+        assert!(cache.last_pose().is_none());
+        let cold = pose(&preview(n)).expect("registered after a global search");
+        let c = case.tumor_centre();
+        // The same minimum: point-to-plane ICP stops within a few of its ~0.01 mm tangential
+        // steps of it (IcpOptions::tol_rmse_relative), against a registration error at the
+        // tumor of about 0.3 mm RMS.
+        let apart = (warm * c - cold * c).norm();
+        assert!(apart < 0.05, "the two registrations are {apart} mm apart at the tumor");
+    }
 }

@@ -678,6 +678,9 @@ impl NodeCore {
         if self.preview_job.is_some() {
             self.preview_progress.cancel();
         }
+        if let Ok(base) = &self.plan {
+            base.preview_cache.forget_pose();
+        }
     }
 
     /// The frame of the published outputs: `frame_id`, else the swab's.
