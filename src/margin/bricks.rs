@@ -51,6 +51,8 @@ struct Brick {
     /// Unit direction from the focus (the tumor's centre) to the brick.
     outward: Vector3,
     dirty: bool,
+    /// Voxels ever inserted: a brick whose count is unchanged holds a subset of what it held.
+    inserts: u32,
 }
 
 /// A brick's bounds, as the search reads them.
@@ -60,6 +62,9 @@ struct Hot {
     centre: Point3,
     radius: f64,
     outward: Vector3,
+    /// The brick's slot and [`Brick::inserts`].
+    slot: u32,
+    inserts: u32,
 }
 
 /// A range of a brick's items (2×2×2 voxels) with its nearest distance to the tumor.
@@ -161,6 +166,7 @@ impl Bricks {
                     radius: 0.0,
                     outward: Vector3::zeros(),
                     dirty: true,
+                    inserts: 0,
                 });
                 self.by_key.insert(key, self.slots.len() - 1);
                 self.slots.len() - 1
@@ -173,6 +179,7 @@ impl Bricks {
         b.pos.push(p);
         b.ijk.push([ijk[0] as i32, ijk[1] as i32, ijk[2] as i32]);
         b.dirty = true;
+        b.inserts = b.inserts.wrapping_add(1);
         self.len += 1;
     }
 
@@ -235,7 +242,7 @@ impl Bricks {
         order.sort_unstable_by(|&x, &y| self.slots[x].min_d.total_cmp(&self.slots[y].min_d).then(self.slots[x].key.cmp(&self.slots[y].key)));
         self.hot = order.iter().map(|&s| {
             let b = &self.slots[s];
-            Hot { min_d: b.min_d, centre: b.centre, radius: b.radius, outward: b.outward }
+            Hot { min_d: b.min_d, centre: b.centre, radius: b.radius, outward: b.outward, slot: s as u32, inserts: b.inserts }
         }).collect();
         self.order = order;
     }
@@ -299,6 +306,23 @@ pub struct HitTest<'a> {
     /// the displayed x is A_i x + u_i(x) ([`crate::margin::deform`]).
     fields: &'a [Field],
 }
+
+/// What searches of one member proved ([`HitTest::first_hit_remembering`]); either part is
+/// optional, and neither changes what a search finds.
+#[derive(Default)]
+pub struct Memo<'m> {
+    /// Per brick slot of one [`Bricks`]: the brick's [`Brick::inserts`] + 1 when it was
+    /// proven free of hits (0: not). Removing voxels keeps a brick free of hits; inserting one
+    /// makes the proof stale.
+    pub bricks: Option<&'m mut Vec<u32>>,
+    /// Voxels proven misses under a deformed member (none is kept for a rigid member, whose
+    /// test costs less than the lookup). Valid in any [`Bricks`].
+    pub voxels: Option<&'m mut Misses>,
+}
+
+/// Voxels (linear indices) proven not to land inside the tumor under one member: the test is
+/// a pure function of the member and the voxel.
+pub type Misses = std::collections::HashSet<u32, foldhash::fast::FixedState>;
 
 /// Slack (voxel units) that makes every floating-point tie count as touching.
 const TOUCH: f64 = 1e-9;
@@ -541,6 +565,53 @@ impl HitTest<'_> {
         false
     }
 
+    /// A proof, without evaluating the field at x, that [`HitTest::lands_inside_deformed`]
+    /// reports a miss for the voxel x: `y_lin` = A x + u(c) + ∇u(c)(x − c) is the moved centre
+    /// linearised at a point c at distance `r` = |x − c| (the brick's centre), `half` the
+    /// moved cube's bounding-box half extent under L + ∇u(c) (index units), `curv` the field's
+    /// second-derivative bound K. The true moved centre lies within ½ K r² of `y_lin`, and
+    /// ‖∇u(x) − ∇u(c)‖₂ ≤ K r widens each half extent by at most ½ √3 K r, so the
+    /// candidate box of the exact test lies within this one grown by both. Surface criterion
+    /// only: when that box lies in the 26-neighbourhood of `y_lin`'s nearest voxel and the
+    /// dilated tumor does not hold it, no tumor voxel is in reach (`false`: no proof, test it).
+    #[inline]
+    fn misses_linearised(&self, y_lin: &Point3, r: f64, curv: f64, half: &[f64; 3], field: &Field) -> bool {
+        if self.criterion != Criterion::Surface {
+            return false;
+        }
+        let t = self.tumor;
+        let inv = 1.0 / t.spacing_mm;
+        let rho = self.offset_radius;
+        let dilation = (0.5 * field.curvature_bound * rho * rho + crate::margin::deform::FIELD_ROUNDING_MM) * inv;
+        let shift = (0.5 * curv * r * r + 4.0 * crate::margin::deform::FIELD_ROUNDING_MM) * inv + 1e-7;
+        // (Half extents are in index units already: ½ Σ_j |M_aj| for a cube of edge one voxel.)
+        let widen = 0.5 * 3f64.sqrt() * curv * r + 1e-7;
+        let f = [(y_lin.x - t.origin.x) * inv + 0.5, (y_lin.y - t.origin.y) * inv + 0.5, (y_lin.z - t.origin.z) * inv + 0.5];
+        // The exact test's centre F lies within `shift` of f and its half extents are at most
+        // `h`, so its candidates along an axis, ⌈F − 1 − H⌉ ..= ⌊F + H⌋, lie in
+        // ⌈f − 1 − reach⌉ ..= ⌊f + reach⌋ (reach = shift + h).
+        let dims = t.dims;
+        let mut n = [0i64; 3];
+        for a in 0..3 {
+            let h = half[a] + TOUCH + dilation + widen;
+            let reach = shift + h;
+            let na = ifloor(f[a]);
+            // Candidates along a: ⌈f − 1 − reach⌉ ..= ⌊f + reach⌋ must lie in na − 1 ..= na + 1.
+            if !(f[a] - 1.0 - reach > (na - 2) as f64 && f[a] + reach < (na + 2) as f64) {
+                return false;
+            }
+            n[a] = na;
+        }
+        let inside = (0..3).all(|a| n[a] >= 0 && (n[a] as usize) < dims[a]);
+        if !inside {
+            // Beyond a voxel off the grid: nothing within reach (the tumor never touches the
+            // grid's edge); otherwise no proof.
+            return (0..3).any(|a| n[a] < -1 || n[a] > dims[a] as i64);
+        }
+        let v = n[0] as usize + dims[0] * (n[1] as usize + dims[1] * n[2] as usize);
+        !Self::bit(&self.dilated, v)
+    }
+
     /// [`HitTest::lands_inside`] for member `member` with its deformation field `field`: the
     /// voxel's moved centre is A x + u(x), its moved cube lies in the parallelepiped of
     /// M = L + ∇u(x) around it dilated by δ = ½ K ρ² (see [`crate::margin::deform`]), and the
@@ -684,7 +755,11 @@ impl HitTest<'_> {
     /// hit is found first; every brick is visited unless a hit stops the search. `reach`
     /// bounds the member's displacement anywhere (+ slack).
     /// [`Bricks::refresh`] must have run since the last change.
-    fn search(&self, bricks: &Bricks, member: usize, reach: f64, skip: impl Fn(u32) -> bool, mut visit: impl FnMut(f64, u32) -> bool) -> Option<(f64, u32)> {
+    /// `memo`: what earlier searches of this member proved ([`Memo`]), for a search that
+    /// stops at its first hit and skips nothing (`skip` always false): bricks proven free of
+    /// hits are passed over, and so (for a deformed member) are voxels proven misses; what
+    /// this search proves is added. The first hit is the same with or without it.
+    fn search(&self, bricks: &Bricks, member: usize, reach: f64, skip: impl Fn(u32) -> bool, mut memo: Memo, mut visit: impl FnMut(f64, u32) -> bool) -> Option<(f64, u32)> {
         let (a, m, lin) = (&self.affines[member], &self.views[member], self.lin[member]);
         let field = self.fields.get(member);
         for towards in [true, false] {
@@ -692,64 +767,91 @@ impl HitTest<'_> {
                 if hot.min_d > reach {
                     break;
                 }
+                if memo.bricks.as_ref().is_some_and(|p| p.get(hot.slot as usize) == Some(&hot.inserts.wrapping_add(1))) {
+                    continue;
+                }
                 let mut v = apply(a, &hot.centre) - hot.centre;
                 // Which pass a brick belongs to follows the member's affine part (for a deformed
                 // member too: its field is evaluated once per brick, in that brick's pass).
                 if (v.dot(&hot.outward) < 0.0) != towards {
                     continue;
                 }
-                let footprint = hot.radius + self.offset_radius;
-                let mut disp = v.norm() + lin * footprint + self.slack;
-                let mut bf = None;
-                if let Some(f) = field {
-                    // sup |u| first: most bricks are out of reach at the cost of the affine.
-                    if hot.min_d > disp + f.sup_mm {
-                        continue;
+                // Leaving the block without returning proves the brick free of hits.
+                'brick: {
+                    let footprint = hot.radius + self.offset_radius;
+                    let mut disp = v.norm() + lin * footprint + self.slack;
+                    let mut bf = None;
+                    if let Some(f) = field {
+                        // sup |u| first: most bricks are out of reach at the cost of the affine.
+                        if hot.min_d > disp + f.sup_mm {
+                            break 'brick;
+                        }
+                        let g = BrickField::at(f, &hot.centre);
+                        v += g.u;
+                        disp = v.norm() + lin * footprint + g.spread(footprint) + self.slack;
+                        bf = Some(g);
                     }
-                    let g = BrickField::at(f, &hot.centre);
-                    v += g.u;
-                    disp = v.norm() + lin * footprint + g.spread(footprint) + self.slack;
-                    bf = Some(g);
-                }
-                if hot.min_d > disp {
-                    continue;
-                }
-                let b = &bricks.slots[s];
-                if self.use_shift_tables && !self.brick_may_hit(bricks, b, m, &v, lin, bf) {
-                    continue;
-                }
-                // A deformed member's displacement at a voxel x of the brick, linearised at the
-                // brick's centre: v + (L − I + ∇u(c))(x − c), within ½ K |x − c|² (and its
-                // footprint within ‖L − I + ∇u(c)‖ ρ + the same remainder at |x − c| + ρ).
-                let linearised = bf.map(|g| {
-                    let lj = Matrix3::new(a[0] - 1.0, a[1], a[2], a[4], a[5] - 1.0, a[6], a[8], a[9], a[10] - 1.0) + g.jacobian;
-                    (lj, lj.norm() * (1.0 + 1e-12), g.curv)
-                });
-                for c in &b.cells {
-                    if c.min_d > disp {
-                        break;
+                    if hot.min_d > disp {
+                        break 'brick;
                     }
-                    for k in c.start as usize..c.end as usize {
-                        let (d, idx, _) = b.items[k];
-                        if d > disp {
+                    let b = &bricks.slots[s];
+                    if self.use_shift_tables && !self.brick_may_hit(bricks, b, m, &v, lin, bf) {
+                        break 'brick;
+                    }
+                    // A deformed member's displacement at a voxel x of the brick, linearised at the
+                    // brick's centre: v + (L − I + ∇u(c))(x − c), within ½ K |x − c|² (and its
+                    // footprint within ‖L − I + ∇u(c)‖ ρ + the same remainder at |x − c| + ρ).
+                    let linearised = bf.map(|g| {
+                        let lj = Matrix3::new(a[0] - 1.0, a[1], a[2], a[4], a[5] - 1.0, a[6], a[8], a[9], a[10] - 1.0) + g.jacobian;
+                        // Half extent per axis (index units) of the moved cube's bounding box
+                        // under M = L + ∇u(c): ½ Σ_j |M_aj|.
+                        let half = [0, 1, 2].map(|r| 0.5 * ((lj[(r, 0)] + if r == 0 { 1.0 } else { 0.0 }).abs() + (lj[(r, 1)] + if r == 1 { 1.0 } else { 0.0 }).abs() + (lj[(r, 2)] + if r == 2 { 1.0 } else { 0.0 }).abs()));
+                        (lj, lj.norm() * (1.0 + 1e-12), g.curv, half)
+                    });
+                    for c in &b.cells {
+                        if c.min_d > disp {
                             break;
                         }
-                        if skip(idx) {
-                            continue;
-                        }
-                        let hit = match (field, &linearised) {
-                            (Some(f), Some((lj, ljn, curv))) => {
-                                let dx = b.pos[k] - hot.centre;
-                                let r = dx.norm() + self.offset_radius;
-                                let bound = (v + lj * dx).norm() + ljn * self.offset_radius + 0.5 * curv * r * r + 2.0 * crate::margin::deform::FIELD_ROUNDING_MM + self.slack;
-                                d <= bound && self.lands_inside_deformed(member, f, &b.pos[k])
+                        for k in c.start as usize..c.end as usize {
+                            let (d, idx, _) = b.items[k];
+                            if d > disp {
+                                break;
                             }
-                            _ => self.lands_inside(m, &b.pos[k]),
-                        };
-                        if hit && visit(d, idx) {
-                            return Some((d, idx));
+                            if skip(idx) {
+                                continue;
+                            }
+                            let hit = match (field, &linearised) {
+                                (Some(f), Some((lj, ljn, curv, half))) => {
+                                    let dx = b.pos[k] - hot.centre;
+                                    let moved = v + lj * dx;
+                                    let r = dx.norm() + self.offset_radius;
+                                    let bound = moved.norm() + ljn * self.offset_radius + 0.5 * curv * r * r + 2.0 * crate::margin::deform::FIELD_ROUNDING_MM + self.slack;
+                                    if d > bound || memo.voxels.as_ref().is_some_and(|v| v.contains(&idx)) || self.misses_linearised(&(b.pos[k] + moved), dx.norm(), *curv, half, f) {
+                                        false
+                                    } else {
+                                        let hit = self.lands_inside_deformed(member, f, &b.pos[k]);
+                                        if !hit {
+                                            if let Some(v) = memo.voxels.as_mut() {
+                                                v.insert(idx);
+                                            }
+                                        }
+                                        hit
+                                    }
+                                }
+                                _ => self.lands_inside(m, &b.pos[k]),
+                            };
+                            if hit && visit(d, idx) {
+                                return Some((d, idx));
+                            }
                         }
                     }
+                }
+                if let Some(p) = memo.bricks.as_mut() {
+                    let slot = hot.slot as usize;
+                    if p.len() <= slot {
+                        p.resize(slot + 1, 0);
+                    }
+                    p[slot] = hot.inserts.wrapping_add(1);
                 }
             }
         }
@@ -764,8 +866,15 @@ impl HitTest<'_> {
     /// Every voxel for which `skip` is false that lands inside the tumor under member
     /// `member` (`skip` is asked first, so known voxels cost no test).
     pub fn hits_except(&self, bricks: &Bricks, member: usize, reach: f64, skip: impl Fn(u32) -> bool) -> Vec<u32> {
+        self.hits_except_remembering(bricks, member, reach, skip, None)
+    }
+
+    /// [`HitTest::hits_except`] with `misses`, a deformed member's voxels proven misses by
+    /// earlier searches (skipped without a test; what this search proves is added).
+    pub fn hits_except_remembering(&self, bricks: &Bricks, member: usize, reach: f64, skip: impl Fn(u32) -> bool, misses: Option<&mut Misses>) -> Vec<u32> {
+        let memo = Memo { bricks: None, voxels: misses.filter(|_| self.deformed()) };
         let mut out = Vec::new();
-        self.search(bricks, member, reach, skip, |_, idx| {
+        self.search(bricks, member, reach, skip, memo, |_, idx| {
             out.push(idx);
             false
         });
@@ -776,6 +885,21 @@ impl HitTest<'_> {
     /// search order of [`HitTest::search`]. `reach` bounds the member's displacement anywhere
     /// (+ slack). [`Bricks::refresh`] must have run since the last change.
     pub fn first_hit(&self, bricks: &Bricks, member: usize, reach: f64) -> Option<(f64, u32)> {
-        self.search(bricks, member, reach, |_| false, |_, _| true)
+        self.search(bricks, member, reach, |_| false, Memo::default(), |_, _| true)
+    }
+
+    /// [`HitTest::first_hit`] (the same voxel) with `memo`, what earlier searches of this
+    /// member proved: bricks of `bricks` free of hits (valid while a brick only loses voxels)
+    /// and, for a deformed member, voxels that miss. Both are skipped without a test, and
+    /// what this search proves is added. `memo` belongs to one member; its bricks part to one
+    /// [`Bricks`].
+    pub fn first_hit_remembering(&self, bricks: &Bricks, member: usize, reach: f64, memo: Memo) -> Option<(f64, u32)> {
+        let memo = Memo { voxels: memo.voxels.filter(|_| self.deformed()), ..memo };
+        self.search(bricks, member, reach, |_| false, memo, |_, _| true)
+    }
+
+    /// Whether the members carry deformation fields.
+    pub fn deformed(&self) -> bool {
+        !self.fields.is_empty()
     }
 }

@@ -12,7 +12,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::error::MarginError;
-use crate::margin::bricks::{Bricks, HitTest};
+use crate::margin::bricks::{Bricks, HitTest, Memo, Misses};
 use crate::margin::risk::{upper_bound_95, Criterion, NearestRule, RiskModel};
 use crate::margin::{neighbours26, Roi};
 use crate::math::Point3;
@@ -229,9 +229,14 @@ const NOT_AT_RISK: u8 = 2;
 /// ([`TransferBase::AtRisk`]: it lands inside the tumor under one of the first
 /// [`AT_RISK_SAMPLE`] members) and its variable ranking key. Both are properties of the voxel,
 /// the ensemble, the nearest rule and the criterion alone, so margins grown for several α or
-/// both methods compute each once. Use a cache with one model only.
+/// both methods compute each once. Under deformed members it also keeps, per member, the
+/// voxels its test proved misses (a pure function of the member and the voxel: a member whose
+/// hit moves into the margin is searched again without testing them again, in this growth or
+/// the next). Use a cache with one model only.
 pub struct GrowCache {
     at_risk: Vec<AtomicU8>,
+    /// Per member (made by the first growth under deformed members): its proven misses.
+    misses: std::sync::OnceLock<Vec<std::sync::Mutex<Misses>>>,
     /// f64 bits of the squared Mahalanobis key; NaN bits: not yet known.
     keys: Vec<AtomicU64>,
     rule: NearestRule,
@@ -243,6 +248,7 @@ impl GrowCache {
         let n = roi.tumor.len();
         Self {
             at_risk: (0..n).map(|_| AtomicU8::new(UNKNOWN)).collect(),
+            misses: std::sync::OnceLock::new(),
             keys: (0..n).map(|_| AtomicU64::new(f64::NAN.to_bits())).collect(),
             rule: opts.nearest_rule,
             criterion: opts.criterion,
@@ -268,6 +274,9 @@ pub fn grow_with(roi: &Roi, model: &RiskModel, method: Method, opts: &GrowOption
     let need_at_risk = opts.transfer_base == TransferBase::AtRisk;
     let test = HitTest::new(&lookup, opts.criterion, &model.affines).with_fields(&model.fields);
     let slack = test.slack;
+    let misses = test.deformed().then(|| cache.misses.get_or_init(|| (0..n).map(|_| std::sync::Mutex::new(Misses::default())).collect())).filter(|m| m.len() == n);
+    // Member i's memo, locked (one member per task: never contended within a growth).
+    let memo_of = |i: usize| misses.map(|m| m[i].lock().unwrap_or_else(|e| e.into_inner()));
     let grow_mm = roi.footprint_growth(opts.criterion);
     let key_of = |idx: u32| match method {
         Method::Variable => {
@@ -303,7 +312,8 @@ pub fn grow_with(roi: &Roi, model: &RiskModel, method: Method, opts: &GrowOption
                 // same whatever the order).
                 let known = |v: u32| cache.at_risk[v as usize].load(Ordering::Relaxed) == AT_RISK;
                 (0..n.min(AT_RISK_SAMPLE)).into_par_iter().for_each(|i| {
-                    for v in test.hits_except(search, i, bounds[i] + slack, known) {
+                    let mut lock = memo_of(i);
+                    for v in test.hits_except_remembering(search, i, bounds[i] + slack, known, lock.as_deref_mut()) {
                         cache.at_risk[v as usize].store(AT_RISK, Ordering::Relaxed);
                     }
                 });
@@ -333,6 +343,8 @@ pub fn grow_with(roi: &Roi, model: &RiskModel, method: Method, opts: &GrowOption
     let mut fresh_bricks: Option<Bricks> = None;
     let mut shell: Vec<Entry> = entries_of(&shell0, &shell_bricks, &reach.bounds, &mut spent);
     let mut member_hit: Vec<Option<u32>> = vec![None; n];
+    // Per member, the shell bricks its rescans proved free of hits (see `Memo`).
+    let mut proven: Vec<Vec<u32>> = vec![Vec::new(); n];
     // hit_stamp[v] == iteration + 1: some member's recorded hit is v in this iteration.
     let mut hit_stamp: Vec<u32> = vec![0; state.len()];
     let mut margin_voxels = 0usize;
@@ -342,17 +354,22 @@ pub fn grow_with(roi: &Roi, model: &RiskModel, method: Method, opts: &GrowOption
     loop {
         // II-C: overall risk, incrementally.
         let bounds = &reach.bounds;
-        let scan = |i: usize, bricks: &Bricks| test.first_hit(bricks, i, bounds[i] + slack).map(|h| h.1);
+        // A scan remembers what the member's earlier scans proved (its shell bricks free of
+        // hits, its deformed misses): the same first hit, found without testing again.
+        let scan = |i: usize, bricks: &Bricks, proven: Option<&mut Vec<u32>>| {
+            let mut lock = memo_of(i);
+            test.first_hit_remembering(bricks, i, bounds[i] + slack, Memo { bricks: proven, voxels: lock.as_deref_mut() }).map(|h| h.1)
+        };
         // A member whose reach falls short of every new voxel cannot hit one (the search
         // would stop at its first brick; skipping it here saves the call).
         let new_bricks = fresh_bricks.as_ref().unwrap_or(&shell_bricks);
         let fresh_min = new_bricks.min_d();
         let t = Instant::now();
-        member_hit.par_iter_mut().enumerate().for_each(|(i, h)| match *h {
+        member_hit.par_iter_mut().zip(proven.par_iter_mut()).enumerate().for_each(|(i, (h, proven))| match *h {
             Some(v) if state[v as usize] == SHELL => {}
-            Some(_) => *h = scan(i, &shell_bricks),
+            Some(_) => *h = scan(i, &shell_bricks, Some(proven)),
             None if bounds[i] + slack < fresh_min => {}
-            None => *h = scan(i, new_bricks),
+            None => *h = scan(i, new_bricks, None),
         });
         spent[2] += t.elapsed().as_secs_f64();
         let hits = member_hit.iter().filter(|h| h.is_some()).count();
@@ -726,6 +743,49 @@ mod tests {
         }
         eprintln!("deformed members: {} true contacts found, {} reported within the slack", checked[0], checked[1]);
         assert!(checked[0] > 50, "true contacts checked: {checked:?}");
+    }
+
+    /// A member's search that remembers what its earlier searches proved (its bricks free of
+    /// hits, a deformed member's misses) finds the same first hit as a fresh search while the
+    /// set loses and gains voxels as a growth's shell does; and it does remember.
+    #[test]
+    fn remembered_searches_find_the_same_first_hit_as_fresh_ones() {
+        let roi = ball_roi(3.0, 0.4, 6.0);
+        let aff = rigid_members(80, 5, 0.02, 0.5, Point3::new(1.0, 0.0, 0.0));
+        let prior = crate::margin::deform::Deformation { sd_mm: 0.8, length_mm: 6.0 };
+        for model in [RiskModel::new(aff.clone(), 0.01), RiskModel::new(aff, 0.01).with_deformation(&prior, 9)] {
+            let lookup = roi.tumor_lookup();
+            let test = HitTest::new(&lookup, Criterion::Surface, &model.affines).with_fields(&model.fields);
+            let n = model.len();
+            let (mut proven, mut misses) = (vec![Vec::new(); n], vec![Misses::default(); n]);
+            let mut shell = shell_of(&roi, &roi.tumor).unwrap();
+            let mut bricks = bricks_of(&roi, &shell);
+            let (c, _) = roi.bounding_ball();
+            let bounds = test.displacement_bounds(&c, roi.padding_mm + 6.0);
+            let mut agreed = [0usize; 2];
+            for g in [0.3, 0.8, 1.4, 2.0, 2.8, 3.6] {
+                for i in 0..n {
+                    let fresh = test.first_hit(&bricks, i, bounds[i] + test.slack);
+                    let memo = Memo { bricks: Some(&mut proven[i]), voxels: Some(&mut misses[i]) };
+                    assert_eq!(test.first_hit_remembering(&bricks, i, bounds[i] + test.slack, memo), fresh, "member {i}, layer {g}");
+                    agreed[fresh.is_some() as usize] += 1;
+                }
+                // The next shell: voxels within g become margin, their free neighbours shell.
+                let solid: Vec<u8> = roi.dist_mm.iter().zip(&roi.tumor).map(|(&d, &t)| (t != 0 || d <= g) as u8).collect();
+                let next = shell_of(&roi, &solid).unwrap();
+                let keep: std::collections::HashSet<u32> = next.iter().copied().collect();
+                let had: std::collections::HashSet<u32> = shell.iter().copied().collect();
+                bricks.remove_where(shell.iter().map(|&v| roi.geometry.unlinear(v as usize)), |v| !keep.contains(&v));
+                for &u in next.iter().filter(|u| !had.contains(u)) {
+                    bricks.insert(roi.geometry.unlinear(u as usize), u, roi.geometry.world_of(u as usize), roi.dist_mm[u as usize]);
+                }
+                bricks.refresh();
+                shell = next;
+            }
+            assert!(agreed[0] > 20 && agreed[1] > 20, "both outcomes compared: {agreed:?}");
+            assert!(proven.iter().flatten().any(|&p| p != 0), "bricks were proven free of hits");
+            assert_eq!(misses.iter().any(|m| !m.is_empty()), !model.fields.is_empty(), "misses kept for deformed members only");
+        }
     }
 
     /// The growth under deformed members: its incremental risk equals the risk of its final
