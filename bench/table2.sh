@@ -25,15 +25,18 @@ plan() {
   "$bin" plan --quiet --overwrite --nr "$nr" --segmentation "$out/real-case/phantom.seg.nrrd" --swab "$out/real-case/swab.csv" \
     --guess "$out/real-case/initial_guess.json" --truth "$out/real-case/ground_truth.json" --out "$dir" "$@" >/dev/null
 }
-[ -f "$out/phantom-paper/report.json" ] || demo "$out/phantom-paper" --preset paper
+# The paper's rows keep a registration our rival check would refuse (it did not have one:
+# config/no_rival_refusal.yaml says why).
+paper=(--preset paper --config "$root/config/no_rival_refusal.yaml")
+[ -f "$out/phantom-paper/report.json" ] || demo "$out/phantom-paper" "${paper[@]}"
 [ -f "$out/phantom-default/report.json" ] || demo "$out/phantom-default"
-[ -f "$out/real-paper/report.json" ] || plan "$out/real-paper" --preset paper
+[ -f "$out/real-paper/report.json" ] || plan "$out/real-paper" "${paper[@]}"
 [ -f "$out/real-default/report.json" ] || plan "$out/real-default"
 # Equal risk: the variable margin at the uniform margin's achieved risk.
 for c in phantom-default real-default phantom-paper real-paper; do
   a=$(python3 -c "import json,sys; m={x['method']:x for x in json.load(open(sys.argv[1]))['margins']}; print(max(m['uniform']['risk'], 1e-9))" "$out/$c/report.json")
   if [ ! -f "$out/$c-equal/report.json" ]; then
-    extra=(); [[ $c == *paper ]] && extra=(--preset paper)
+    extra=(); [[ $c == *paper ]] && extra=("${paper[@]}")
     if [[ $c == phantom* ]]; then demo "$out/$c-equal" "${extra[@]}" --methods variable --stop-on-estimate --alpha "$a"; else plan "$out/$c-equal" "${extra[@]}" --methods variable --stop-on-estimate --alpha "$a"; fi
   fi
 done

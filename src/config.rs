@@ -774,5 +774,12 @@ mod file_tests {
         rest.ensemble.error_sources = Config::default().ensemble.error_sources;
         rest.registration.nominal.noise_prior_mm = Config::default().registration.nominal.noise_prior_mm;
         assert_eq!(rest, Config::default());
+        // Table II's paper rows: the rival check relaxed, nothing else.
+        let r = Config::load(&dir.join("no_rival_refusal.yaml")).unwrap();
+        r.validate().unwrap();
+        assert_eq!(r.registration.nominal.rival_probability, 0.999);
+        let mut rest = r.clone();
+        rest.registration.nominal.rival_probability = Config::default().registration.nominal.rival_probability;
+        assert_eq!(rest, Config::default());
     }
 }
