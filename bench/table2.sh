@@ -9,6 +9,8 @@
 # Runs go to target/table2/ (kept; delete to rerun). About 30 minutes on 2 cores (the paper's
 # settings register every member exactly).
 #   bench/table2.sh            NR=5000 bench/table2.sh   (quicker, noisier)
+# Also writes target/table2/table2.json (every number of the tables, the command, the
+# commit); KEEP=1 copies it and the Markdown to bench/results/table2.{json,md}.
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 out="$root/target/table2"
@@ -42,10 +44,18 @@ for c in phantom-default real-default phantom-paper real-paper; do
 done
 [ -f "$out/voxel-0.4/report.json" ] || demo "$out/voxel-0.4"
 [ -f "$out/voxel-0.2/report.json" ] || demo "$out/voxel-0.2" --spacing 0.2
-python3 - "$out" <<'PY'
+commit="$(git -C "$root" rev-parse HEAD)$(git -C "$root" diff --quiet || echo '+dirty')"
+python3 - "$out" "$nr" "$commit" <<'PY' | tee "$out/table2.md"
 import json, os, sys
-out = sys.argv[1]
+out, nr, commit = sys.argv[1], int(sys.argv[2]), sys.argv[3]
+kept = {"command": ("" if nr == 25000 else f"NR={nr} ") + "bench/table2.sh", "commit": commit, "n_registrations": nr, "runs": {}}
+def keep(name):
+    r = json.load(open(os.path.join(out, name, "report.json")))
+    margin_keys = ["method", "margin_volume_cm3", "risk", "shell_mahalanobis_mean", "shell_mahalanobis_std", "kidney_in_margin_cm3", "thickness_min_mm", "thickness_mean_mm", "thickness_max_mm", "iterations", "growth_seconds"]
+    reg_keys = ["metric", "target_points", "nominal_rmse_mm", "members", "members_converged", "error_rms_at_tumor_mm", "true_error_at_tumor_mm", "r2_error_on_perturbation"]
+    kept["runs"][name] = {"command": r.get("command"), "margins": [{k: m.get(k) for k in margin_keys} for m in r["margins"]], "registration": {k: r["registration"].get(k) for k in reg_keys}, "ensemble_s": r["timings"]["ensemble_s"]}
 def rep(name):
+    keep(name)
     return json.load(open(os.path.join(out, name, "report.json")))
 def t2(title, runs):
     print(f"\n{title}\n")
@@ -78,4 +88,9 @@ for c in ["phantom-default", "real-default", "phantom-paper", "real-paper"]:
     v = rep(c + "-equal")["margins"][0]
     print(f"| {c} | {u['risk']:.4f} | {u['margin_volume_cm3']:.2f} | {v['risk']:.4f} | {v['margin_volume_cm3']:.2f} | {v['margin_volume_cm3'] / u['margin_volume_cm3']:.2f} |")
 t2("Voxel size (phantom, our defaults)", [("0.4 mm", "voxel-0.4"), ("0.2 mm", "voxel-0.2")])
+json.dump(kept, open(os.path.join(out, "table2.json"), "w"), indent=2)
 PY
+if [ -n "${KEEP:-}" ]; then
+  cp "$out/table2.json" "$out/table2.md" "$root/bench/results/"
+  echo "kept bench/results/table2.json and table2.md" >&2
+fi
