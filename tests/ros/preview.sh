@@ -9,5 +9,6 @@ export FASTRTPS_DEFAULT_PROFILES_FILE="$root/config/fastdds_console.xml"
 out="$(timeout 400 "$run" python "$root/tests/interop/rclpy_preview.py" "$root/bags/phantom_swab" /safemargin)" \
   || { echo "rclpy preview console failed" >&2; tail -30 "$work/n.log" >&2; exit 1; }
 result preview "$out"
-# The node's own account of each preview (from the newest point to its outputs).
-result preview_log "$(grep -o 'preview from [0-9]* swab points: .*' "$work/n.log" | python3 -c 'import json,sys; print(json.dumps([l.strip() for l in sys.stdin]))')"
+# The node's own account of each preview (from the newest point to its outputs), and of
+# the ones without a margin, given up (past the preview's time limit) or failed.
+result preview_log "$(grep -oE '(live )?preview from [0-9]+ swab points.*' "$work/n.log" | python3 -c 'import json,sys; print(json.dumps([l.strip() for l in sys.stdin]))')"
