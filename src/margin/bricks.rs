@@ -568,21 +568,22 @@ impl HitTest<'_> {
     /// A proof, without evaluating the field at x, that [`HitTest::lands_inside_deformed`]
     /// reports a miss for the voxel x: `y_lin` = A x + u(c) + ∇u(c)(x − c) is the moved centre
     /// linearised at a point c at distance `r` = |x − c| (the brick's centre), `half` the
-    /// moved cube's bounding-box half extent under L + ∇u(c) (index units), `curv` the field's
-    /// second-derivative bound K. The true moved centre lies within ½ K r² of `y_lin`, and
+    /// moved cube's bounding-box half extent under L + ∇u(c) (index units), K the field's
+    /// second-derivative bound. The true moved centre lies within ½ K r² of `y_lin`, and
     /// ‖∇u(x) − ∇u(c)‖₂ ≤ K r widens each half extent by at most ½ √3 K r, so the
     /// candidate box of the exact test lies within this one grown by both. Surface criterion
     /// only: when that box lies in the 26-neighbourhood of `y_lin`'s nearest voxel and the
     /// dilated tumor does not hold it, no tumor voxel is in reach (`false`: no proof, test it).
     #[inline]
-    fn misses_linearised(&self, y_lin: &Point3, r: f64, curv: f64, half: &[f64; 3], field: &Field) -> bool {
+    fn misses_linearised(&self, y_lin: &Point3, r: f64, half: &[f64; 3], field: &Field) -> bool {
         if self.criterion != Criterion::Surface {
             return false;
         }
         let t = self.tumor;
         let inv = 1.0 / t.spacing_mm;
         let rho = self.offset_radius;
-        let dilation = (0.5 * field.curvature_bound * rho * rho + crate::margin::deform::FIELD_ROUNDING_MM) * inv;
+        let curv = field.curvature_bound;
+        let dilation = (0.5 * curv * rho * rho + crate::margin::deform::FIELD_ROUNDING_MM) * inv;
         let shift = (0.5 * curv * r * r + 4.0 * crate::margin::deform::FIELD_ROUNDING_MM) * inv + 1e-7;
         // (Half extents are in index units already: ½ Σ_j |M_aj| for a cube of edge one voxel.)
         let widen = 0.5 * 3f64.sqrt() * curv * r + 1e-7;
@@ -805,7 +806,8 @@ impl HitTest<'_> {
                         let lj = Matrix3::new(a[0] - 1.0, a[1], a[2], a[4], a[5] - 1.0, a[6], a[8], a[9], a[10] - 1.0) + g.jacobian;
                         // Half extent per axis (index units) of the moved cube's bounding box
                         // under M = L + ∇u(c): ½ Σ_j |M_aj|.
-                        let half = [0, 1, 2].map(|r| 0.5 * ((lj[(r, 0)] + if r == 0 { 1.0 } else { 0.0 }).abs() + (lj[(r, 1)] + if r == 1 { 1.0 } else { 0.0 }).abs() + (lj[(r, 2)] + if r == 2 { 1.0 } else { 0.0 }).abs()));
+                        let m = lj + Matrix3::identity();
+                        let half = [0, 1, 2].map(|r| 0.5 * (m[(r, 0)].abs() + m[(r, 1)].abs() + m[(r, 2)].abs()));
                         (lj, lj.norm() * (1.0 + 1e-12), g.curv, half)
                     });
                     for c in &b.cells {
@@ -826,7 +828,7 @@ impl HitTest<'_> {
                                     let moved = v + lj * dx;
                                     let r = dx.norm() + self.offset_radius;
                                     let bound = moved.norm() + ljn * self.offset_radius + 0.5 * curv * r * r + 2.0 * crate::margin::deform::FIELD_ROUNDING_MM + self.slack;
-                                    if d > bound || memo.voxels.as_ref().is_some_and(|v| v.contains(&idx)) || self.misses_linearised(&(b.pos[k] + moved), dx.norm(), *curv, half, f) {
+                                    if d > bound || memo.voxels.as_ref().is_some_and(|v| v.contains(&idx)) || self.misses_linearised(&(b.pos[k] + moved), dx.norm(), half, f) {
                                         false
                                     } else {
                                         let hit = self.lands_inside_deformed(member, f, &b.pos[k]);
