@@ -1,5 +1,5 @@
 """The live preview in a real rclpy graph (rmw_fastrtps_cpp): the dVRK side plays the bag's
-kinematics and pedal at 0.35× speed; a console receives ~/preview/margin_risk,
+kinematics and pedal at 0.2× speed; a console receives ~/preview/margin_risk,
 ~/preview/margin_mesh, ~/preview/convergence, ~/swab_guidance and ~/status as they come.
 Once two previews have arrived, ComputeMargin is called while a preview runs (~/status
 preview_running); a reply that says the preview yielded is the final computation (else the
@@ -26,7 +26,7 @@ sys.path.insert(0, __file__.rsplit("/", 1)[0])
 from rclpy_console import bag_messages  # noqa: E402
 
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL, history=HistoryPolicy.KEEP_LAST)
-RATE = 0.35
+RATE = 0.2
 
 
 def main():
