@@ -609,6 +609,39 @@ mod tests {
         assert!(m < 0.9 * e, "Mahalanobis-nearest {m} vs Euclidean-nearest {e}");
     }
 
+    /// The Mahalanobis-nearest key, pruned by the Euclidean reach and by the box lower bound (`BoxBound`),
+    /// is the minimum over every tumor boundary voxel, bit for bit: isotropic, strongly
+    /// anisotropic (sd 0.3 / 0.3 / 4 mm) and rotating members, both footprints. It fails when
+    /// the bound is not a lower bound (a boundary voxel that would win is skipped).
+    #[test]
+    fn pruned_mahalanobis_key_is_the_minimum_over_every_boundary_voxel() {
+        let roi = ball_roi(4.0, 0.4, 8.0);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(33);
+        let nrm = Normal::new(0.0, 1.0).unwrap();
+        for (sd, rot) in [([1.0, 1.0, 1.0], 0.0), ([0.3, 0.3, 4.0], 0.0), ([0.5, 2.0, 0.2], 0.05)] {
+            let aff: Vec<[f64; 12]> = (0..500)
+                .map(|_| {
+                    let rv = Vector3::new(nrm.sample(&mut rng), nrm.sample(&mut rng), nrm.sample(&mut rng)) * rot;
+                    let t = Vector3::new(sd[0] * nrm.sample(&mut rng), sd[1] * nrm.sample(&mut rng), sd[2] * nrm.sample(&mut rng));
+                    affine12(&crate::math::rigid_about(&Point3::new(0.0, 5.0, 0.0), &rv, &t))
+                })
+                .collect();
+            let model = RiskModel::new(aff, 0.4f64.powi(2) / 12.0);
+            for grow_mm in [0.0, 0.4] {
+                let mut pruned_away = 0usize;
+                for idx in (0..roi.tumor.len()).filter(|&i| roi.tumor[i] == 0).step_by(97) {
+                    let x = roi.geometry.world_of(idx);
+                    let (mu, _, inv) = model.precision_at(&x);
+                    let every = roi.boundary_points.iter().map(|t| crate::margin::box_mahalanobis_d2(&mu, &inv, t, grow_mm)).fold(f64::INFINITY, f64::min);
+                    let key = roi.mahalanobis_d2(&model, idx, NearestRule::Mahalanobis, grow_mm);
+                    assert_eq!(key.to_bits(), every.to_bits(), "voxel {idx}, sd {sd:?}, rot {rot}, g {grow_mm}: {key} vs {every}");
+                    pruned_away += (key < roi.mahalanobis_d2(&model, idx, NearestRule::Euclidean, grow_mm)) as usize;
+                }
+                assert!(pruned_away > 0, "no voxel whose Mahalanobis-nearest voxel is not its Euclidean-nearest one: the test would not see a wrong prune");
+            }
+        }
+    }
+
     #[test]
     fn fast_overall_risk_equals_brute_force() {
         let roi = ball_roi(4.0, 0.4, 5.0);

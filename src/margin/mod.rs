@@ -208,16 +208,26 @@ impl Roi {
                 let lmax = max_eigenvalue(&s);
                 let r = (upper * lmax).sqrt() * (1.0 + 1e-9) + grow_mm * 3f64.sqrt() + 1e-12;
                 let mut best = upper;
-                let mut cands = self.boundary_tree.within_unsorted::<SquaredEuclidean>(&q, r * r);
-                cands.sort_unstable_by(|a, b| a.distance.total_cmp(&b.distance).then(a.item.cmp(&b.item)));
-                let slack = grow_mm * 3f64.sqrt();
-                for c in cands {
-                    // Nearest first: once the bound reaches the best, no farther centre wins.
-                    let gap = (c.distance.sqrt() - slack).max(0.0);
-                    if gap * gap >= best * lmax * (1.0 + 1e-9) {
+                // Every centre in reach with its lower bound ([`BoxBound`]); those that could
+                // beat `upper`, lowest bound first; once a bound is above the best, no later
+                // centre wins (nor ties): the minimum over them all, bit for bit.
+                let bound = BoxBound::new(&inv, grow_mm);
+                let cut = |b: f64| b * (1.0 + 1e-6) + 1e-12;
+                let mut cands: Vec<(f64, usize)> = self
+                    .boundary_tree
+                    .within_unsorted::<SquaredEuclidean>(&q, r * r)
+                    .into_iter()
+                    .filter_map(|c| {
+                        let lb = bound.below(&mu, &self.boundary_points[c.item as usize]);
+                        (lb <= cut(upper)).then_some((lb, c.item as usize))
+                    })
+                    .collect();
+                cands.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+                for (lb, item) in cands {
+                    if lb > cut(best) {
                         break;
                     }
-                    best = best.min(d2_to(&self.boundary_points[c.item as usize]));
+                    best = best.min(d2_to(&self.boundary_points[item]));
                 }
                 best
             }
@@ -264,6 +274,39 @@ pub fn box_mahalanobis_d2(mu: &Point3, p: &Matrix3, t: &Point3, g: f64) -> f64 {
         }
     }
     quad(&Point3::from(y))
+}
+
+/// A lower bound of [`box_mahalanobis_d2`] that costs three dot products: with P = Σ_k w_k u_k u_kᵀ
+/// (eigen-decomposed once per voxel), (μ − y)ᵀ P (μ − y) = Σ_k w_k (u_k·(μ − y))², and over the
+/// box |y − t|∞ ≤ g each term is at least w_k (|u_k·(μ − t)| − g‖u_k‖₁)₊² (the sum of the
+/// terms' minima is at most the minimum of the sum). Exact for g = 0 up to rounding, and far
+/// tighter than the Euclidean bound (distance² / λmax) when the error is anisotropic. The
+/// rounding of the eigen-decomposition is covered by the 10⁻⁶ relative cut its users apply.
+struct BoxBound {
+    /// u_k scaled by √w_k, and g‖u_k‖₁√w_k.
+    rows: [Vector3; 3],
+    reach: [f64; 3],
+}
+
+impl BoxBound {
+    fn new(p: &Matrix3, g: f64) -> Self {
+        let e = p.symmetric_eigen();
+        let mut rows = [Vector3::zeros(); 3];
+        let mut reach = [0.0; 3];
+        for k in 0..3 {
+            let u = e.eigenvectors.column(k).into_owned();
+            let sw = e.eigenvalues[k].max(0.0).sqrt();
+            rows[k] = u * sw;
+            reach[k] = g.max(0.0) * (u.x.abs() + u.y.abs() + u.z.abs()) * sw;
+        }
+        Self { rows, reach }
+    }
+
+    #[inline]
+    fn below(&self, mu: &Point3, t: &Point3) -> f64 {
+        let d = mu - t;
+        (0..3).map(|k| (self.rows[k].dot(&d).abs() - self.reach[k]).max(0.0).powi(2)).sum()
+    }
 }
 
 fn max_eigenvalue(s: &Matrix3) -> f64 {
