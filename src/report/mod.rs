@@ -267,6 +267,25 @@ pub fn metrics(roi: &Roi, r: &GrowResult, surface: &MarginSurface) -> MarginMetr
     }
 }
 
+/// When both margins were grown and the variable one takes more tissue than the uniform one,
+/// both keeping the same risk bound. The variable margin ranks shell voxels by the point
+/// risk, a Gaussian model of the error (its Mahalanobis distance); where the members that
+/// leave tumor behind are not where that model expects them, it grows where the error is
+/// spread instead (the paper's settings on both Table II cases; a sparse, noisy swab with
+/// many unconverged members). Volumes as displayed (the partial-volume band in both).
+pub fn comparison_note(roi: &Roi, margins: &[GrowResult]) -> Option<String> {
+    let of = |m: Method| margins.iter().find(|r| r.method == m);
+    let (v, u) = (of(Method::Variable)?, of(Method::Uniform)?);
+    let cm3 = |r: &GrowResult| displayed::margin_voxels(roi, &r.margin).iter().filter(|&&x| x != 0).count() as f64 * roi.voxel_volume_mm3() / 1000.0;
+    let (cv, cu) = (cm3(v), cm3(u));
+    (cv > cu).then(|| {
+        format!(
+            "the variable margin takes {cv:.2} cm³ against the uniform one's {cu:.2} cm³ ({:.1}×) at the same risk bound: it ranks shell voxels by a Gaussian model of the error (the point risk), and the members that leave tumor behind are not where that model expects them. Both keep the bound; the uniform margin removes less tissue.",
+            cv / cu
+        )
+    })
+}
+
 /// What the tumor segmentation's resolution adds to every margin, when it is in the model.
 pub fn partial_volume_note(case: &Case, plan: &PlanResult) -> Option<String> {
     let band = plan.roi.partial_volume_band().filter(|&b| b).count() as f64 * plan.roi.voxel_volume_mm3() / 1000.0;
@@ -633,6 +652,7 @@ pub fn write_run(dir: &OutputDir, case: &Case, plan: &PlanResult, config: &Confi
         structures: &structures,
         notes: {
             let mut n = notes(&plan.registration, config);
+            n.extend(comparison_note(&plan.roi, &plan.margins));
             n.extend(partial_volume_note(case, plan));
             n.extend(structure_notes(&structures, config.margin.alpha));
             n
@@ -690,6 +710,32 @@ pub struct RunOutputs {
 mod tests {
     use super::*;
     use crate::registration::ensemble::GridCalibration;
+
+    /// The comparison note: only with both margins, only when the variable one grew more
+    /// voxels, with the two volumes from the grown voxels.
+    #[test]
+    fn the_comparison_note_says_when_the_variable_margin_takes_more_tissue() {
+        let g = crate::volume::Geometry::axis_aligned([10, 10, 10], Point3::origin(), 0.5).unwrap();
+        let roi = Roi::from_grid(g.clone(), (0..g.len()).map(|i| (i == 555) as u8).collect(), vec![1; g.len()], 2.0);
+        let grown = |method, voxels: usize| GrowResult {
+            method,
+            margin: (0..g.len()).map(|i| (i < voxels) as u8).collect(),
+            shell: Vec::new(),
+            log: Vec::new(),
+            hits: 0,
+            n_members: 2000,
+            risk: 0.0,
+            risk_upper: 0.0015,
+            shell_mahalanobis: Vec::new(),
+            seconds: 0.0,
+        };
+        let (v, u) = (grown(Method::Variable, 400), grown(Method::Uniform, 100));
+        let n = comparison_note(&roi, &[v, u]).expect("variable 4x the uniform margin: a note");
+        assert!(n.contains("0.05 cm³ against the uniform one's 0.01 cm³ (4.0×)"), "{n}");
+        assert_eq!(comparison_note(&roi, &[grown(Method::Variable, 100), grown(Method::Uniform, 400)]), None);
+        assert_eq!(comparison_note(&roi, &[grown(Method::Variable, 100), grown(Method::Uniform, 100)]), None);
+        assert_eq!(comparison_note(&roi, &[grown(Method::Variable, 400)]), None, "one margin: nothing to compare");
+    }
 
     fn summary(grid_calibration: Option<GridCalibration>) -> RegistrationSummary {
         RegistrationSummary {

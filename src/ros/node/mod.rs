@@ -389,6 +389,7 @@ pub fn compute(base: &PlanBase, job: Job, progress: &JobProgress) -> Result<Comp
                 ),
                 &crate::report::notes(&result.registration, &config)
                     .into_iter()
+                    .chain(crate::report::comparison_note(&result.roi, &result.margins))
                     .chain(crate::report::structure_notes(&crate::report::structure_metrics(&result.roi, &result.structures), alpha))
                     .chain(node_notes)
                     .collect::<Vec<_>>(),
