@@ -195,7 +195,7 @@ impl Roi {
     }
 
     fn mahalanobis_d2_at(&self, model: &RiskModel, x: &Point3, euclidean_nearest: &Point3, rule: NearestRule, grow_mm: f64) -> f64 {
-        let (mu, s, inv) = model.precision_at(x);
+        let (mu, _, inv) = model.precision_at(x);
         let d2_to = |t: &Point3| box_mahalanobis_d2(&mu, &inv, t, grow_mm);
         match rule {
             NearestRule::Euclidean => d2_to(euclidean_nearest),
@@ -204,14 +204,13 @@ impl Roi {
                 let nn = self.boundary_tree.nearest_one::<SquaredEuclidean>(&q);
                 let upper = d2_to(&self.boundary_points[nn.item as usize]);
                 // d² ≥ dist(mu, box)² / λmax(Σ) ≥ (|mu − t| − g√3)² / λmax: only centres
-                // within √(upper·λmax) + g√3 can beat `upper`.
-                let lmax = max_eigenvalue(&s);
-                let r = (upper * lmax).sqrt() * (1.0 + 1e-9) + grow_mm * 3f64.sqrt() + 1e-12;
+                // within √(upper·λmax) + g√3 can beat `upper` (λmax of the precision used).
+                let bound = BoxBound::new(&inv, grow_mm);
+                let r = (upper * bound.largest_variance()).sqrt() * (1.0 + 1e-9) + grow_mm * 3f64.sqrt() + 1e-12;
                 let mut best = upper;
                 // Every centre in reach with its lower bound ([`BoxBound`]); those that could
                 // beat `upper`, lowest bound first; once a bound is above the best, no later
                 // centre wins (nor ties): the minimum over them all, bit for bit.
-                let bound = BoxBound::new(&inv, grow_mm);
                 let cut = |b: f64| b * (1.0 + 1e-6) + 1e-12;
                 let mut cands: Vec<(f64, usize)> = self
                     .boundary_tree
@@ -286,6 +285,8 @@ struct BoxBound {
     /// u_k scaled by √w_k, and g‖u_k‖₁√w_k.
     rows: [Vector3; 3],
     reach: [f64; 3],
+    /// The smallest w_k: 1 / λmax of the covariance P⁻¹.
+    w_min: f64,
 }
 
 impl BoxBound {
@@ -299,7 +300,12 @@ impl BoxBound {
             rows[k] = u * sw;
             reach[k] = g.max(0.0) * (u.x.abs() + u.y.abs() + u.z.abs()) * sw;
         }
-        Self { rows, reach }
+        Self { rows, reach, w_min: e.eigenvalues.min() }
+    }
+
+    /// λmax of the covariance P⁻¹ (infinite when P is singular: every centre is in reach).
+    fn largest_variance(&self) -> f64 {
+        if self.w_min > 0.0 { 1.0 / self.w_min } else { f64::INFINITY }
     }
 
     #[inline]
@@ -309,9 +315,6 @@ impl BoxBound {
     }
 }
 
-fn max_eigenvalue(s: &Matrix3) -> f64 {
-    s.symmetric_eigenvalues().max()
-}
 
 /// Check inputs common to growth.
 pub fn validate_alpha(alpha: f64) -> Result<(), MarginError> {

@@ -711,8 +711,8 @@ mod tests {
     use super::*;
     use crate::registration::ensemble::GridCalibration;
 
-    /// The comparison note: only with both margins, only when the variable one grew more
-    /// voxels, with the two volumes from the grown voxels.
+    /// The comparison note: only with both margins, only when the variable one takes more
+    /// tissue, with both volumes as displayed.
     #[test]
     fn the_comparison_note_says_when_the_variable_margin_takes_more_tissue() {
         let g = crate::volume::Geometry::axis_aligned([10, 10, 10], Point3::origin(), 0.5).unwrap();
