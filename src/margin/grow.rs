@@ -615,10 +615,15 @@ mod tests {
     /// the bound is not a lower bound (a boundary voxel that would win is skipped).
     #[test]
     fn pruned_mahalanobis_key_is_the_minimum_over_every_boundary_voxel() {
-        let roi = ball_roi(4.0, 0.4, 8.0);
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(33);
         let nrm = Normal::new(0.0, 1.0).unwrap();
-        for (sd, rot) in [([1.0, 1.0, 1.0], 0.0), ([0.3, 0.3, 4.0], 0.0), ([0.5, 2.0, 0.2], 0.05)] {
+        // A small tumor (a few boundary cubes) and a larger one (hundreds).
+        for (roi, step, sd, rot) in [
+            (ball_roi(4.0, 0.4, 8.0), 97, [1.0, 1.0, 1.0], 0.0),
+            (ball_roi(4.0, 0.4, 8.0), 97, [0.3, 0.3, 4.0], 0.0),
+            (ball_roi(4.0, 0.4, 8.0), 97, [0.5, 2.0, 0.2], 0.05),
+            (ball_roi(9.0, 0.5, 6.0), 1009, [0.3, 2.5, 0.6], 0.03),
+        ] {
             let aff: Vec<[f64; 12]> = (0..500)
                 .map(|_| {
                     let rv = Vector3::new(nrm.sample(&mut rng), nrm.sample(&mut rng), nrm.sample(&mut rng)) * rot;
@@ -629,7 +634,7 @@ mod tests {
             let model = RiskModel::new(aff, 0.4f64.powi(2) / 12.0);
             for grow_mm in [0.0, 0.4] {
                 let mut pruned_away = 0usize;
-                for idx in (0..roi.tumor.len()).filter(|&i| roi.tumor[i] == 0).step_by(97) {
+                for idx in (0..roi.tumor.len()).filter(|&i| roi.tumor[i] == 0).step_by(step) {
                     let x = roi.geometry.world_of(idx);
                     let (mu, _, inv) = model.precision_at(&x);
                     let every = roi.boundary_points.iter().map(|t| crate::margin::box_mahalanobis_d2(&mu, &inv, t, grow_mm)).fold(f64::INFINITY, f64::min);

@@ -39,7 +39,7 @@ pub fn neighbours26() -> [[i64; 3]; 26] {
 
 /// The isotropic, LPS-aligned working grid around the tumor with everything the growth
 /// needs precomputed: tumor and kidney masks, distance to the tumor and the nearest tumor
-/// voxel of every voxel, and the tumor boundary in a k-d tree.
+/// voxel of every voxel, and the tumor boundary in a k-d tree and in cubes.
 #[derive(Clone)]
 pub struct Roi {
     pub geometry: Geometry,
@@ -59,7 +59,51 @@ pub struct Roi {
     /// Tumor voxels with a 6-neighbour outside the tumor.
     pub boundary_points: Vec<Point3>,
     boundary_tree: ImmutableKdTree<f64, 3>,
+    /// The boundary points in cubes of [`BOUNDARY_BIN_MM`]: the Mahalanobis-nearest search
+    /// bounds a whole cube before its points.
+    boundary_bins: BoundaryBins,
     pub padding_mm: f64,
+}
+
+/// Edge of the cubes the tumor boundary points are binned in (mm).
+const BOUNDARY_BIN_MM: f64 = 2.0;
+
+/// The tumor boundary points grouped by cube: each cube's centre, and its points as a range
+/// of `order` (indices into the boundary points).
+#[derive(Clone, Default)]
+struct BoundaryBins {
+    centres: Vec<Point3>,
+    ranges: Vec<(u32, u32)>,
+    order: Vec<u32>,
+    /// The cube centres, for the cubes in Euclidean reach.
+    tree: Option<ImmutableKdTree<f64, 3>>,
+}
+
+impl BoundaryBins {
+    fn new(points: &[Point3], origin: &Point3) -> Self {
+        let key = |p: &Point3| {
+            let f = (p - origin) / BOUNDARY_BIN_MM;
+            (f.z.floor() as i64, f.y.floor() as i64, f.x.floor() as i64)
+        };
+        let mut order: Vec<u32> = (0..points.len() as u32).collect();
+        order.sort_by_key(|&i| (key(&points[i as usize]), i));
+        let mut bins = Self { order, ..Default::default() };
+        let mut start = 0;
+        while start < bins.order.len() {
+            let k = key(&points[bins.order[start] as usize]);
+            let mut end = start + 1;
+            while end < bins.order.len() && key(&points[bins.order[end] as usize]) == k {
+                end += 1;
+            }
+            let c = |a: i64| (a as f64 + 0.5) * BOUNDARY_BIN_MM;
+            bins.centres.push(origin + Vector3::new(c(k.2), c(k.1), c(k.0)));
+            bins.ranges.push((start as u32, end as u32));
+            start = end;
+        }
+        let arr: Vec<[f64; 3]> = bins.centres.iter().map(|c| [c.x, c.y, c.z]).collect();
+        bins.tree = (!arr.is_empty()).then(|| ImmutableKdTree::new_from_slice(&arr));
+        bins
+    }
 }
 
 impl Roi {
@@ -142,7 +186,8 @@ impl Roi {
         let arr: Vec<[f64; 3]> = boundary_points.iter().map(|p| [p.x, p.y, p.z]).collect();
         let boundary_tree = ImmutableKdTree::new_from_slice(&arr);
         let segmented_tumor = tumor.clone();
-        Self { geometry, spacing_mm, tumor, segmented_tumor, kidney, dist_mm, nearest_tumor, boundary_points, boundary_tree, padding_mm }
+        let boundary_bins = BoundaryBins::new(&boundary_points, &geometry.origin());
+        Self { geometry, spacing_mm, tumor, segmented_tumor, kidney, dist_mm, nearest_tumor, boundary_points, boundary_tree, boundary_bins, padding_mm }
     }
 
     pub fn voxel_volume_mm3(&self) -> f64 {
@@ -202,31 +247,41 @@ impl Roi {
             NearestRule::Mahalanobis => {
                 let q = [mu.x, mu.y, mu.z];
                 let nn = self.boundary_tree.nearest_one::<SquaredEuclidean>(&q);
-                let upper = d2_to(&self.boundary_points[nn.item as usize]);
-                // d² ≥ dist(mu, box)² / λmax(Σ) ≥ (|mu − t| − g√3)² / λmax: only centres
-                // within √(upper·λmax) + g√3 can beat `upper` (λmax of the precision used).
-                let bound = BoxBound::new(&inv, grow_mm);
-                let r = (upper * bound.largest_variance()).sqrt() * (1.0 + 1e-9) + grow_mm * 3f64.sqrt() + 1e-12;
-                let mut best = upper;
-                // Every centre in reach with its lower bound ([`BoxBound`]); those that could
-                // beat `upper`, lowest bound first; once a bound is above the best, no later
-                // centre wins (nor ties): the minimum over them all, bit for bit.
+                let mut best = d2_to(&self.boundary_points[nn.item as usize]);
+                // The cubes whose lower bound ([`BoxBound`], the cube's half edge added to the
+                // footprint) could beat the best, lowest bound first; in each, the points whose
+                // own bound could. Once a bound is above the best, nothing after it wins (nor
+                // ties): the minimum over every boundary point, bit for bit.
                 let cut = |b: f64| b * (1.0 + 1e-6) + 1e-12;
-                let mut cands: Vec<(f64, usize)> = self
-                    .boundary_tree
+                let bound = BoxBound::new(&inv);
+                let (g, g_cube) = (grow_mm.max(0.0), grow_mm.max(0.0) + BOUNDARY_BIN_MM / 2.0);
+                let bins = &self.boundary_bins;
+                let Some(tree) = &bins.tree else { return best };
+                // d² ≥ dist(mu, box)² / λmax(Σ) ≥ (|mu − t| − g√3)² / λmax: only points within
+                // √(best·λmax) + g√3 of mu can beat `best`, in cubes whose centre is within
+                // that and half a cube diagonal (λmax of the precision used).
+                let r = (best * bound.largest_variance()).sqrt() * (1.0 + 1e-9) + g_cube * 3f64.sqrt() + 1e-12;
+                let mut order: Vec<(f64, usize)> = tree
                     .within_unsorted::<SquaredEuclidean>(&q, r * r)
                     .into_iter()
-                    .filter_map(|c| {
-                        let lb = bound.below(&mu, &self.boundary_points[c.item as usize]);
-                        (lb <= cut(upper)).then_some((lb, c.item as usize))
+                    .filter_map(|n| {
+                        let b = n.item as usize;
+                        let lb = bound.below(&mu, &bins.centres[b], g_cube);
+                        (lb <= cut(best)).then_some((lb, b))
                     })
                     .collect();
-                cands.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-                for (lb, item) in cands {
+                order.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+                for (lb, b) in order {
                     if lb > cut(best) {
                         break;
                     }
-                    best = best.min(d2_to(&self.boundary_points[item]));
+                    let (start, end) = bins.ranges[b];
+                    for &i in &bins.order[start as usize..end as usize] {
+                        let t = &self.boundary_points[i as usize];
+                        if bound.below(&mu, t, g) <= cut(best) {
+                            best = best.min(d2_to(t));
+                        }
+                    }
                 }
                 best
             }
@@ -282,39 +337,39 @@ pub fn box_mahalanobis_d2(mu: &Point3, p: &Matrix3, t: &Point3, g: f64) -> f64 {
 /// tighter than the Euclidean bound (distance² / λmax) when the error is anisotropic. The
 /// rounding of the eigen-decomposition is covered by the 10⁻⁶ relative cut its users apply.
 struct BoxBound {
-    /// u_k scaled by √w_k, and g‖u_k‖₁√w_k.
+    /// u_k scaled by √w_k, and ‖u_k‖₁√w_k.
     rows: [Vector3; 3],
-    reach: [f64; 3],
+    l1: [f64; 3],
     /// The smallest w_k: 1 / λmax of the covariance P⁻¹.
     w_min: f64,
 }
 
 impl BoxBound {
-    fn new(p: &Matrix3, g: f64) -> Self {
+    fn new(p: &Matrix3) -> Self {
         let e = p.symmetric_eigen();
         let mut rows = [Vector3::zeros(); 3];
-        let mut reach = [0.0; 3];
+        let mut l1 = [0.0; 3];
         for k in 0..3 {
             let u = e.eigenvectors.column(k).into_owned();
             let sw = e.eigenvalues[k].max(0.0).sqrt();
             rows[k] = u * sw;
-            reach[k] = g.max(0.0) * (u.x.abs() + u.y.abs() + u.z.abs()) * sw;
+            l1[k] = (u.x.abs() + u.y.abs() + u.z.abs()) * sw;
         }
-        Self { rows, reach, w_min: e.eigenvalues.min() }
+        Self { rows, l1, w_min: e.eigenvalues.min() }
     }
 
-    /// λmax of the covariance P⁻¹ (infinite when P is singular: every centre is in reach).
+    /// λmax of the covariance P⁻¹ (infinite when P is singular: everything is in reach).
     fn largest_variance(&self) -> f64 {
         if self.w_min > 0.0 { 1.0 / self.w_min } else { f64::INFINITY }
     }
 
+    /// The bound for the box of half edge `g` around `t`.
     #[inline]
-    fn below(&self, mu: &Point3, t: &Point3) -> f64 {
+    fn below(&self, mu: &Point3, t: &Point3, g: f64) -> f64 {
         let d = mu - t;
-        (0..3).map(|k| (self.rows[k].dot(&d).abs() - self.reach[k]).max(0.0).powi(2)).sum()
+        (0..3).map(|k| (self.rows[k].dot(&d).abs() - g * self.l1[k]).max(0.0).powi(2)).sum()
     }
 }
-
 
 /// Check inputs common to growth.
 pub fn validate_alpha(alpha: f64) -> Result<(), MarginError> {
