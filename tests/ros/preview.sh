@@ -3,9 +3,10 @@
 source "$(dirname "$0")/lib.sh"
 run="$root/target/rosenv/run"
 # A preview every 50 points: the bag at 0.2× brings 50 in about 3.4 s, more than a preview's
-# 1–2 s. Slow enough that a preview giving up (a swab just inside the preview's 2.5 mm gate:
-# a 14 cm³ margin, 8–14 s; `safemargin preview --every 5` shows them at 210–215 points)
-# leaves the rest of the bag time for the previews and the ComputeMargin the test needs.
+# 1–2 s. Slow enough that a slow preview (a swab just inside the preview's 2.5 mm gate: a
+# 14 cm³ margin, 8–10 s, `safemargin preview --every 5` at 210–215 points; it gives up at
+# 10 s under load) leaves the rest of the bag time for the previews and the ComputeMargin
+# the test needs.
 node n -p gate_topic:=/console/coag -p preview.every_points:=50 >/dev/null
 sleep 1
 export FASTRTPS_DEFAULT_PROFILES_FILE="$root/config/fastdds_console.xml"
