@@ -81,24 +81,19 @@ struct BoundaryBins {
 
 impl BoundaryBins {
     fn new(points: &[Point3], origin: &Point3) -> Self {
-        let key = |p: &Point3| {
+        let cube = |p: &Point3| {
             let f = (p - origin) / BOUNDARY_BIN_MM;
-            (f.z.floor() as i64, f.y.floor() as i64, f.x.floor() as i64)
+            [f.z.floor() as i64, f.y.floor() as i64, f.x.floor() as i64]
         };
-        let mut order: Vec<u32> = (0..points.len() as u32).collect();
-        order.sort_by_key(|&i| (key(&points[i as usize]), i));
-        let mut bins = Self { order, ..Default::default() };
-        let mut start = 0;
-        while start < bins.order.len() {
-            let k = key(&points[bins.order[start] as usize]);
-            let mut end = start + 1;
-            while end < bins.order.len() && key(&points[bins.order[end] as usize]) == k {
-                end += 1;
-            }
-            let c = |a: i64| (a as f64 + 0.5) * BOUNDARY_BIN_MM;
-            bins.centres.push(origin + Vector3::new(c(k.2), c(k.1), c(k.0)));
-            bins.ranges.push((start as u32, end as u32));
-            start = end;
+        let mut keyed: Vec<([i64; 3], u32)> = points.iter().enumerate().map(|(i, p)| (cube(p), i as u32)).collect();
+        keyed.sort_unstable();
+        let mut bins = Self { order: keyed.iter().map(|&(_, i)| i).collect(), ..Default::default() };
+        let mut start = 0u32;
+        for run in keyed.chunk_by(|a, b| a.0 == b.0) {
+            let [k, j, i] = run[0].0.map(|a| (a as f64 + 0.5) * BOUNDARY_BIN_MM);
+            bins.centres.push(origin + Vector3::new(i, j, k));
+            bins.ranges.push((start, start + run.len() as u32));
+            start += run.len() as u32;
         }
         let arr: Vec<[f64; 3]> = bins.centres.iter().map(|c| [c.x, c.y, c.z]).collect();
         bins.tree = (!arr.is_empty()).then(|| ImmutableKdTree::new_from_slice(&arr));
