@@ -62,9 +62,20 @@ fn py_info(file: &Path) -> Value {
     serde_json::from_slice(&o.stdout).unwrap()
 }
 
+/// The folder the tests of this file share, under Cargo's target folder. A static is never
+/// dropped, so a `TempDir` here would leak a copy of every output into the system's temporary
+/// folder on each run; this one is emptied at the first use of a run instead, and holds at most
+/// the last run's outputs.
 fn tmp() -> &'static Path {
-    static T: OnceLock<tempfile::TempDir> = OnceLock::new();
-    T.get_or_init(|| tempfile::tempdir().unwrap()).path()
+    static T: OnceLock<PathBuf> = OnceLock::new();
+    T.get_or_init(|| {
+        let d = Path::new(env!("CARGO_TARGET_TMPDIR")).join("cli");
+        if d.exists() {
+            std::fs::remove_dir_all(&d).unwrap();
+        }
+        std::fs::create_dir_all(&d).unwrap();
+        d
+    })
 }
 
 /// A phantom case made once: the procedural kidney, its swab, guess and truth.

@@ -22,9 +22,20 @@ fn ok(args: &[&str]) -> String {
     String::from_utf8_lossy(&o.stdout).into_owned()
 }
 
+/// The folder the tests of this file share, under Cargo's target folder. A static is never
+/// dropped, so a `TempDir` here would leak a copy of every output into the system's temporary
+/// folder on each run; this one is emptied at the first use of a run instead, and holds at most
+/// the last run's outputs.
 fn tmp() -> &'static Path {
-    static T: OnceLock<tempfile::TempDir> = OnceLock::new();
-    T.get_or_init(|| tempfile::tempdir().unwrap()).path()
+    static T: OnceLock<PathBuf> = OnceLock::new();
+    T.get_or_init(|| {
+        let d = Path::new(env!("CARGO_TARGET_TMPDIR")).join("physical");
+        if d.exists() {
+            std::fs::remove_dir_all(&d).unwrap();
+        }
+        std::fs::create_dir_all(&d).unwrap();
+        d
+    })
 }
 
 /// The default demo, run once.
