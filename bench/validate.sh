@@ -17,7 +17,8 @@
 # NR (registrations per surgery, default 2000; per-alpha: --nr-per-alpha, ⌈20/α⌉ per α), SHARDS (default: the
 # cores), HOSTS (GNU parallel --sshlogin list; the binary must be at the same path there),
 # RUNS (slice directories, default target/validate-campaign), OUT (default
-# bench/results/validate), EXTRA (more validate flags).
+# bench/results/validate), EXTRA (more validate flags); with --profile, PROFILE_N (surgeries,
+# default 6) and CAMPAIGN_N (the campaign size the set-up is spread over, default 200).
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 source "$root/bench/lib.sh"
@@ -43,12 +44,18 @@ if [ "${1:-}" = "--profile" ]; then
     "$b" validate --quiet --overwrite --scenario nominal --surgeries "$n" --out "$d" "$@" >/dev/null || [ $? -eq 3 ]
     local end; end=$(date +%s.%N)
     if [ -f "$d/profile.json" ]; then
-      python3 - "$d/profile.json" <<'PY'
+      python3 - "$d/profile.json" "${CAMPAIGN_N:-200}" <<'PY'
 import json, sys
 p = json.load(open(sys.argv[1]))
 for x in p["setup"] + p["phases"]:
     print(f"  {x['name']:<38} wall {x['wall_s']:8.2f} s   CPU {x['cpu_s']:8.2f} s")
 print(f"  {p['surgeries']} surgeries, {p['jobs']} at once, {p['threads']} threads: {p['surgeries_per_minute']:.2f} surgeries/min (wall), {p['surgeries_per_cpu_minute']:.2f} per minute of {p['threads']} dedicated cores (CPU)")
+# The figure of merit of a campaign: the scenario's set-up (made once per scenario and
+# process) spread over CAMPAIGN_N surgeries rather than over this short run's.
+n, m = p["surgeries"], int(sys.argv[2])
+setup = sum(x["cpu_s"] for x in p["setup"])
+per = (p["cpu_s"] - setup) / max(n, 1) + setup / m
+print(f"  with the set-up spread over {m} surgeries: {per:.2f} CPU s per surgery, {p['threads'] * 60 / per:.2f} surgeries per minute of {p['threads']} dedicated cores")
 PY
     fi
     python3 -c "import sys; n, t = int(sys.argv[1]), float(sys.argv[2]) - float(sys.argv[3]); print(f'  wall {t:.1f} s for {n} surgeries: {60*n/t:.2f} surgeries per minute (load average {open(\"/proc/loadavg\").read().split()[0]})')" "$n" "$end" "$start"

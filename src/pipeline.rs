@@ -333,6 +333,17 @@ impl RunCache {
     pub const GRID_ROOM_MM: f64 = 10.0;
 }
 
+/// Where an ensemble's distance grid comes from.
+#[derive(Clone, Copy)]
+enum GridSource<'a> {
+    /// Made for this swab's reach.
+    Own,
+    /// A run cache's, rebuilt when the swab's reach leaves it.
+    Cache(&'a RunCache),
+    /// Made already, when it covers the swab's reach (else made for this swab).
+    Shared(&'a crate::registration::grid::GridField),
+}
+
 /// Registration quality, as reported.
 #[derive(Debug, Clone, Serialize)]
 pub struct RegistrationSummary {
@@ -702,9 +713,26 @@ impl Plan {
         self.ensemble_cached(target, nominal, progress, None)
     }
 
+    /// [`Plan::ensemble`] on a distance grid made already (`field`, over the same surface),
+    /// when it has this configuration's cell and covers this swab's reach; else on one made
+    /// for this swab. A grid's nodes are a function of the surface alone: a larger grid
+    /// answers every query it shares with a smaller one of the same lattice, and with
+    /// another lattice it answers within the grid's own interpolation error, which the exact
+    /// calibration members measure either way.
+    pub fn ensemble_on(&self, target: &dyn Target, nominal: &Nominal, progress: &dyn Progress, field: Option<&crate::registration::grid::GridField>) -> Result<EnsembleRun> {
+        match field {
+            Some(f) => self.ensemble_from(target, nominal, progress, GridSource::Shared(f)),
+            None => self.ensemble_from(target, nominal, progress, GridSource::Own),
+        }
+    }
+
     /// [`Plan::ensemble`], the distance grid taken from `cache` when it covers this swab's
     /// reach (else built, with room to spare, and kept there).
     fn ensemble_cached(&self, target: &dyn Target, nominal: &Nominal, progress: &dyn Progress, cache: Option<&RunCache>) -> Result<EnsembleRun> {
+        self.ensemble_from(target, nominal, progress, cache.map_or(GridSource::Own, GridSource::Cache))
+    }
+
+    fn ensemble_from(&self, target: &dyn Target, nominal: &Nominal, progress: &dyn Progress, source: GridSource<'_>) -> Result<EnsembleRun> {
         let swab_image: Vec<Point3> = self.swab_robot.iter().map(|p| nominal.image_from_robot * p).collect();
         let reg = &self.config.registration;
         let (opts, noise) = self.ensemble_options(nominal, &swab_image);
@@ -715,9 +743,18 @@ impl Plan {
             (IcpMetric::PointToPlane, Some(h)) if reg.ensemble_grid_calibration < opts.n_registrations => {
                 use crate::registration::grid::{reach_box, GridTarget};
                 let reach = self.ensemble_reach_mm(&swab_image, noise.used_mm);
-                match cache {
-                    None => Some(GridTarget::around(&self.case.surface, &swab_image, reach, h, target)?),
-                    Some(c) => {
+                match source {
+                    GridSource::Own => Some(GridTarget::around(&self.case.surface, &swab_image, reach, h, target)?),
+                    GridSource::Shared(f) => {
+                        let (lo, hi) = reach_box(&swab_image, reach);
+                        if f.cell_mm() == h && f.covers(&lo, &hi) {
+                            Some(GridTarget::from_field(f.clone(), target))
+                        } else {
+                            tracing::debug!("ensemble: the shared distance grid does not cover this swab's reach ({reach:.1} mm): a grid of its own");
+                            Some(GridTarget::around(&self.case.surface, &swab_image, reach, h, target)?)
+                        }
+                    }
+                    GridSource::Cache(c) => {
                         let (lo, hi) = reach_box(&swab_image, reach);
                         let mut kept = c.grid.lock().unwrap_or_else(|e| e.into_inner());
                         match kept.as_ref().filter(|(cell, g)| *cell == h && g.covers(&lo, &hi)) {
@@ -1090,5 +1127,50 @@ mod tests {
             }
         }
         assert!(kept.is_some_and(|c| c > 0));
+    }
+
+    #[test]
+    fn an_ensemble_on_a_shared_grid_is_the_ensemble_on_its_own_when_the_grid_is_the_same_and_close_when_larger() {
+        use crate::registration::grid::{reach_box, GridTarget};
+        let case = Case::phantom(&TumorPlacement::default(), 1, Config::default().surface.smoothing_iterations).unwrap();
+        let swab = simulate_swab(&case.surface, &SwabOptions::default(), 1).unwrap();
+        let mut config = Config::default();
+        config.ensemble.n_registrations = 120;
+        config.registration.ensemble_grid_calibration = 40;
+        config.registration.model_check.enabled = false;
+        let plan = Plan { case: case.clone(), swab_robot: swab.points_robot.clone(), swab_axes: Vec::new(), guess: swab.initial_guess, config, truth: None };
+        let (target, _) = plan.target().unwrap();
+        let nominal = plan.register(target.as_ref()).unwrap();
+        let own = plan.ensemble(target.as_ref(), &nominal, &()).unwrap();
+        let swab_image: Vec<Point3> = plan.swab_robot.iter().map(|p| nominal.image_from_robot * p).collect();
+        let (_, noise) = plan.ensemble_options(&nominal, &swab_image);
+        let reach = plan.ensemble_reach_mm(&swab_image, noise.used_mm);
+        let h = plan.config.registration.ensemble_grid_mm.unwrap();
+        let errors = |e: &EnsembleRun| e.ensemble.members.iter().map(|m| m.error).collect::<Vec<_>>();
+        // The grid the swab would make itself, passed in: the same ensemble, bit for bit.
+        let same = GridTarget::around(&case.surface, &swab_image, reach, h, target.as_ref()).unwrap().field();
+        assert_eq!(errors(&plan.ensemble_on(target.as_ref(), &nominal, &(), Some(&same)).unwrap()), errors(&own));
+        // One that does not cover the swab's reach is not used.
+        let (lo, hi) = reach_box(&swab_image[..1], 2.0);
+        let small = GridTarget::new(&case.surface, lo, hi, h, target.as_ref()).unwrap().field();
+        assert_eq!(errors(&plan.ensemble_on(target.as_ref(), &nominal, &(), Some(&small)).unwrap()), errors(&own));
+        // The whole surface's grid, on another lattice: the exact calibration members are the
+        // same, the grid members move by the two lattices' difference in interpolation error
+        // (measured: up to 0.18 mm at the tumor centre, the exact-to-grid difference being
+        // 0.06-0.07 mm RMS), and the ensemble's mean and spread there stay put.
+        let (lo, hi) = reach_box(&case.surface.vertices, 30.0);
+        let whole = GridTarget::new(&case.surface, lo, hi, h, target.as_ref()).unwrap().field();
+        let shared = plan.ensemble_on(target.as_ref(), &nominal, &(), Some(&whole)).unwrap();
+        assert_eq!(errors(&shared)[..40], errors(&own)[..40]);
+        assert_ne!(errors(&shared), errors(&own), "the whole surface's grid was not used");
+        let c = case.tumor_centre();
+        let stats = |e: &EnsembleRun| {
+            let u: Vec<Vector3> = e.ensemble.members.iter().map(|m| m.error * c - c).collect();
+            let mean = u.iter().fold(Vector3::zeros(), |a, x| a + x) / u.len() as f64;
+            (mean, (u.iter().map(|x| (x - mean).norm_squared()).sum::<f64>() / u.len() as f64).sqrt())
+        };
+        let ((mo, so), (ms, ss)) = (stats(&own), stats(&shared));
+        assert!((ss / so - 1.0).abs() < 0.1, "spread at the tumor centre: own grid {so} mm, shared {ss} mm");
+        assert!((ms - mo).norm() < 0.15 * so, "mean at the tumor centre: own grid {mo:?}, shared {ms:?} (spread {so} mm)");
     }
 }

@@ -255,6 +255,11 @@ impl GridField {
         self.field.len()
     }
 
+    /// The node spacing (mm).
+    pub fn cell_mm(&self) -> f64 {
+        self.h
+    }
+
     /// The grid spans the box `[lo, hi]`.
     pub fn covers(&self, lo: &Point3, hi: &Point3) -> bool {
         (0..3).all(|a| lo[a] >= self.origin[a] && hi[a] <= self.origin[a] + self.h * (self.dims[a] - 1) as f64)

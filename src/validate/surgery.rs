@@ -244,7 +244,7 @@ pub(crate) fn run_surgery(sc: &Scenario, worlds: &[World], cfg: &Config, opts: &
     };
     clock.lap(&mut prof, "model check");
 
-    let run = plan.ensemble(w.target.as_ref(), &nominal, &())?;
+    let run = plan.ensemble_on(w.target.as_ref(), &nominal, &(), w.grid.as_ref())?;
     clock.lap(&mut prof, "ensemble");
 
     let model = crate::pipeline::risk_model_of(&run.ensemble, &plan.config);
@@ -342,7 +342,7 @@ pub(crate) fn out_of_sample(worlds: &[World], cfg: &Config, kept: Kept, n: usize
     let mut risks: Vec<Vec<f64>> = vec![Vec::new(); margins.len()];
     for k in 0..n {
         plan.config.seed = cfg.seed.wrapping_add(1_000_003 * (k as u64 + 1));
-        let ens = plan.ensemble(w.target.as_ref(), &nominal, &())?.ensemble;
+        let ens = plan.ensemble_on(w.target.as_ref(), &nominal, &(), w.grid.as_ref())?.ensemble;
         let model = crate::pipeline::risk_model_of(&ens, &plan.config);
         for (j, (_, _, _, m)) in margins.iter().enumerate() {
             let (hits, n) = crate::margin::grow::risk_of_margin(&w.roi, &model, m, cfg.margin.criterion)?;

@@ -11,6 +11,7 @@ use crate::math::{Iso3, Point3};
 use crate::mesh::TriMesh;
 use crate::phantom::{AnalyticTumor, TumorPlacement};
 use crate::pipeline::{Case, CaseSource, Plan};
+use crate::registration::grid::{reach_box, GridField, GridTarget};
 use crate::registration::target::Target;
 use crate::volume::Mask;
 
@@ -31,7 +32,16 @@ pub(crate) struct World {
     pub tumor_samples: Vec<Point3>,
     pub roi: Roi,
     pub target: Box<dyn Target>,
+    /// The ensemble's distance grid over the whole plan surface, when the configuration
+    /// uses one: made once here instead of once per surgery (a surgery whose swab reaches
+    /// beyond it makes its own).
+    pub grid: Option<GridField>,
 }
+
+/// How far (mm) the shared distance grid extends beyond the plan surface's box: an
+/// ensemble's reach is its perturbation's displacement over the swab plus 4σ and 3 mm
+/// (`Plan::ensemble_reach_mm`), about 20 mm with the default perturbation and 1 mm noise.
+const SHARED_GRID_PAD_MM: f64 = 30.0;
 
 /// `real_kidney`: the real kidney segmentation's path, when the run names one (else the data
 /// setting, [`crate::data`]).
@@ -87,6 +97,14 @@ pub(crate) fn build_world(sc: &Scenario, placement: &TumorPlacement, config: &Co
     let roi = plan_case.roi(grid)?;
     let plan = Plan { case: plan_case.clone(), swab_robot: Vec::new(), swab_axes: Vec::new(), guess: Iso3::identity(), config: config.clone(), truth: None };
     let (target, _) = plan.target()?;
-    Ok(World { plan_case, true_mesh, organ, tumor_samples, roi, target })
+    let reg = &config.registration;
+    let grid = match (reg.icp.metric, reg.ensemble_grid_mm) {
+        (crate::registration::icp::IcpMetric::PointToPlane, Some(h)) => {
+            let (lo, hi) = reach_box(&plan.case.surface.vertices, SHARED_GRID_PAD_MM);
+            Some(GridTarget::new(&plan.case.surface, lo, hi, h, target.as_ref())?.field())
+        }
+        _ => None,
+    };
+    Ok(World { plan_case, true_mesh, organ, tumor_samples, roi, target, grid })
 }
 
