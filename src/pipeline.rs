@@ -1098,14 +1098,21 @@ mod tests {
     /// distance grid the first built with room to spare, and both agree with uncached runs of
     /// the same swabs (the same target and working grid; the ensemble on a grid of another
     /// extent) within Monte-Carlo error at the tumor.
-    #[test]
-    fn a_run_cache_serves_a_growing_swab_like_fresh_runs() {
+    /// The default phantom and swab (seed 1), and a configuration of Nr `nr` with
+    /// `calibration` exact members and no model check.
+    fn phantom_swab_config(nr: usize, calibration: usize) -> (Case, crate::phantom::SimulatedSwab, Config) {
         let case = Case::phantom(&TumorPlacement::default(), 1, Config::default().surface.smoothing_iterations).unwrap();
         let swab = simulate_swab(&case.surface, &SwabOptions::default(), 1).unwrap();
         let mut config = Config::default();
-        config.ensemble.n_registrations = 400;
-        config.registration.ensemble_grid_calibration = 50;
+        config.ensemble.n_registrations = nr;
+        config.registration.ensemble_grid_calibration = calibration;
         config.registration.model_check.enabled = false;
+        (case, swab, config)
+    }
+
+    #[test]
+    fn a_run_cache_serves_a_growing_swab_like_fresh_runs() {
+        let (case, swab, mut config) = phantom_swab_config(400, 50);
         config.margin.methods = Methods::Variable;
         config.margin.alpha = 0.1;
         let plan_of = |n: usize| Plan { case: case.clone(), swab_robot: swab.points_robot[..n].to_vec(), swab_axes: Vec::new(), guess: swab.initial_guess, config: config.clone(), truth: None };
@@ -1132,12 +1139,7 @@ mod tests {
     #[test]
     fn an_ensemble_on_a_shared_grid_is_the_ensemble_on_its_own_when_the_grid_is_the_same_and_close_when_larger() {
         use crate::registration::grid::{reach_box, GridTarget};
-        let case = Case::phantom(&TumorPlacement::default(), 1, Config::default().surface.smoothing_iterations).unwrap();
-        let swab = simulate_swab(&case.surface, &SwabOptions::default(), 1).unwrap();
-        let mut config = Config::default();
-        config.ensemble.n_registrations = 120;
-        config.registration.ensemble_grid_calibration = 40;
-        config.registration.model_check.enabled = false;
+        let (case, swab, config) = phantom_swab_config(120, 40);
         let plan = Plan { case: case.clone(), swab_robot: swab.points_robot.clone(), swab_axes: Vec::new(), guess: swab.initial_guess, config, truth: None };
         let (target, _) = plan.target().unwrap();
         let nominal = plan.register(target.as_ref()).unwrap();
