@@ -1,6 +1,8 @@
 //! End-to-end tests of the `safemargin` binary: demo, phantom → plan on the shipped real
 //! kidney, out-of-sample check, files re-read by independent Python readers, and bad input.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::sync::OnceLock;
@@ -62,20 +64,10 @@ fn py_info(file: &Path) -> Value {
     serde_json::from_slice(&o.stdout).unwrap()
 }
 
-/// The folder the tests of this file share, under Cargo's target folder. A static is never
-/// dropped, so a `TempDir` here would leak a copy of every output into the system's temporary
-/// folder on each run; this one is emptied at the first use of a run instead, and holds at most
-/// the last run's outputs.
+/// The folder the tests of this file share ([`common::fresh_target_dir`]).
 fn tmp() -> &'static Path {
     static T: OnceLock<PathBuf> = OnceLock::new();
-    T.get_or_init(|| {
-        let d = Path::new(env!("CARGO_TARGET_TMPDIR")).join("cli");
-        if d.exists() {
-            std::fs::remove_dir_all(&d).unwrap();
-        }
-        std::fs::create_dir_all(&d).unwrap();
-        d
-    })
+    T.get_or_init(|| common::fresh_target_dir("cli"))
 }
 
 /// A phantom case made once: the procedural kidney, its swab, guess and truth.

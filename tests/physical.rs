@@ -6,6 +6,8 @@
 //! * what is displayed is what is scored: the exported surfaces (STL) never lie inside the
 //!   voxel region they stand for, and enclose it.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::OnceLock;
@@ -22,20 +24,10 @@ fn ok(args: &[&str]) -> String {
     String::from_utf8_lossy(&o.stdout).into_owned()
 }
 
-/// The folder the tests of this file share, under Cargo's target folder. A static is never
-/// dropped, so a `TempDir` here would leak a copy of every output into the system's temporary
-/// folder on each run; this one is emptied at the first use of a run instead, and holds at most
-/// the last run's outputs.
+/// The folder the tests of this file share ([`common::fresh_target_dir`]).
 fn tmp() -> &'static Path {
     static T: OnceLock<PathBuf> = OnceLock::new();
-    T.get_or_init(|| {
-        let d = Path::new(env!("CARGO_TARGET_TMPDIR")).join("physical");
-        if d.exists() {
-            std::fs::remove_dir_all(&d).unwrap();
-        }
-        std::fs::create_dir_all(&d).unwrap();
-        d
-    })
+    T.get_or_init(|| common::fresh_target_dir("physical"))
 }
 
 /// The default demo, run once.
