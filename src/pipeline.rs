@@ -715,10 +715,9 @@ impl Plan {
 
     /// [`Plan::ensemble`] on a distance grid made already (`field`, over the same surface),
     /// when it has this configuration's cell and covers this swab's reach; else on one made
-    /// for this swab. A grid's nodes are a function of the surface alone: a larger grid
-    /// answers every query it shares with a smaller one of the same lattice, and with
-    /// another lattice it answers within the grid's own interpolation error, which the exact
-    /// calibration members measure either way.
+    /// for this swab. On a grid of another lattice or extent the grid members differ by the
+    /// two grids' interpolation errors, which the exact calibration members measure either
+    /// way (`validate` shares one grid per case).
     pub fn ensemble_on(&self, target: &dyn Target, nominal: &Nominal, progress: &dyn Progress, field: Option<&crate::registration::grid::GridField>) -> Result<EnsembleRun> {
         match field {
             Some(f) => self.ensemble_from(target, nominal, progress, GridSource::Shared(f)),
@@ -1094,10 +1093,6 @@ mod tests {
         assert!(with_guided < with_random && with_guided < before, "guided {with_guided}, random {with_random}, before {before}");
     }
 
-    /// A run cache (the live preview's) serves a growing swab: the second run reuses the
-    /// distance grid the first built with room to spare, and both agree with uncached runs of
-    /// the same swabs (the same target and working grid; the ensemble on a grid of another
-    /// extent) within Monte-Carlo error at the tumor.
     /// The default phantom and swab (seed 1), and a configuration of Nr `nr` with
     /// `calibration` exact members and no model check.
     fn phantom_swab_config(nr: usize, calibration: usize) -> (Case, crate::phantom::SimulatedSwab, Config) {
@@ -1110,6 +1105,10 @@ mod tests {
         (case, swab, config)
     }
 
+    /// A run cache (the live preview's) serves a growing swab: the second run reuses the
+    /// distance grid the first built with room to spare, and both agree with uncached runs of
+    /// the same swabs (the same target and working grid; the ensemble on a grid of another
+    /// extent) within Monte-Carlo error at the tumor.
     #[test]
     fn a_run_cache_serves_a_growing_swab_like_fresh_runs() {
         let (case, swab, mut config) = phantom_swab_config(400, 50);

@@ -100,8 +100,9 @@ pub(crate) fn build_world(sc: &Scenario, placement: &TumorPlacement, config: &Co
     let reg = &config.registration;
     let grid = match (reg.icp.metric, reg.ensemble_grid_mm) {
         (crate::registration::icp::IcpMetric::PointToPlane, Some(h)) => {
+            // A grid too large to make (the node cap) leaves each surgery its own.
             let (lo, hi) = reach_box(&plan.case.surface.vertices, SHARED_GRID_PAD_MM);
-            Some(GridTarget::new(&plan.case.surface, lo, hi, h, target.as_ref())?.field())
+            GridTarget::new(&plan.case.surface, lo, hi, h, target.as_ref()).ok().map(|g| g.field())
         }
         _ => None,
     };
