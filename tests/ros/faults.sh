@@ -14,8 +14,15 @@ result bad_method "$("$py" "$client" compute 0 0 banana)"
 "$bin/safemargin" bag play "$root/bags/phantom_swab" --rate 8 >&2
 "$bin/safemargin_node" call compute_margin --alpha 0.05 --nr 3000 --method variable --timeout 300 > "$work/first.json" &
 first=$!
-sleep 1.5
-result second "$("$bin/safemargin_node" call compute_margin --alpha 0.05 --nr 400 --timeout 60)"
+# The second request must arrive while the first computes: wait until the node says it does
+# (a fixed 1.5 s raced the first call's discovery on a loaded host, and the second call then
+# started the computation itself).
+for _ in $(seq 240); do
+  "$bin/safemargin_node" status --timeout 10 2>/dev/null | "$py" -c 'import json, sys; sys.exit(json.load(sys.stdin).get("state") != "computing")' && break
+  sleep 0.25
+done
+second="$(client second n "$bin/safemargin_node" call compute_margin --alpha 0.05 --nr 400 --timeout 60)"
+result second "$second"
 result stop_while_computing "$("$bin/safemargin_node" call stop_swab --timeout 60)"
 wait $first
 result first "$(cat "$work/first.json")"
