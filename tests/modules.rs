@@ -415,7 +415,7 @@ fn architecture_md_shows_the_layers_the_code_has() {
 /// and not where the only way back is test code or a doc comment.
 #[test]
 fn the_check_finds_a_planted_circle_and_ignores_tests_and_docs() {
-    let d = tempfile::tempdir().unwrap();
+    let d = tempfile::tempdir_in(env!("CARGO_TARGET_TMPDIR")).unwrap();
     let w = |rel: &str, text: &str| {
         let p = d.path().join(rel);
         std::fs::create_dir_all(p.parent().unwrap()).unwrap();

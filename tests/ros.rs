@@ -22,6 +22,9 @@ fn scenario(name: &str) -> HashMap<String, Value> {
         .arg("bash")
         .arg(root.join(format!("tests/ros/{name}.sh")))
         .env("SAFEMARGIN_BIN", bin)
+        // The scenario's work folder (mktemp -d) under Cargo's target folder, not a system
+        // temporary folder that may be small.
+        .env("TMPDIR", env!("CARGO_TARGET_TMPDIR"))
         .output()
         .expect("run the scenario in a network namespace");
     let stdout = String::from_utf8_lossy(&out.stdout);
@@ -228,7 +231,7 @@ fn bags_interoperate_with_rosbags_and_mcap_ros2() {
         assert_eq!(fp[3], "PSM1_base");
     }
     // Written by rosbags (zstd chunks, NAME.mcap), read by us.
-    let dir = tempfile::tempdir().unwrap();
+    let dir = tempfile::tempdir_in(env!("CARGO_TARGET_TMPDIR")).unwrap();
     let bag = dir.path().join("pybag");
     let out = Command::new(&py).arg(&script).arg("write").arg(&bag).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
