@@ -23,6 +23,10 @@ if [ ! -f "$data_file" ]; then
   echo "scripts/test.sh: the real kidney phantom is not at $data_file: the tests that need it will be skipped (set SAFEMARGIN_DATA=DIR to run them)" >&2
 fi
 ./scripts/setup-debian.sh
+# Every temporary file of the tests (tempfile, mktemp, pip, the fuzz runs) under target/, on
+# the build's disk, not in a system /tmp that may be small.
+export TMPDIR="$(pwd)/target/tmp"
+mkdir -p "$TMPDIR"
 # The docs (a second, plain python3, which setup-debian.sh makes sure of): every figure
 # matches the JSON it was rendered from, every relative link and #anchor resolves, no
 # narration; the checker's self-test first.
