@@ -5,6 +5,9 @@
 #
 #   fuzz/run.sh [SECONDS_PER_TARGET] [TARGET...]     # default 60 s, every target
 #
+# FUZZ_PROFILE=dev builds without optimisation (about 2 min instead of 5 on 2 cores, fewer
+# executions per second): what the CI smoke run uses, where the build is most of the cost.
+#
 # Seeds come from our own writers and the shipped bag (examples/fuzz_seeds.rs) into
 # fuzz/corpus/<target>/ (ignored by git, grown by the runs). Crashes land in
 # fuzz/artifacts/<target>/ and fail the script; each becomes a regression test in
@@ -17,16 +20,21 @@ targets=("$@")
 if [ ${#targets[@]} -eq 0 ]; then
   targets=(nrrd seg_nrrd nifti stl swab_csv transform_json config_yaml node_params cdr bag)
 fi
+case "${FUZZ_PROFILE:-release}" in
+  release) profile=(--release) ;;
+  dev) profile=(--dev) ;;
+  *) echo "fuzz/run.sh: FUZZ_PROFILE is release or dev, not ${FUZZ_PROFILE}" >&2; exit 2 ;;
+esac
 command -v cargo-fuzz >/dev/null || cargo install cargo-fuzz --locked --quiet
 cd "$root"
 cargo run --release --quiet --example fuzz_seeds -- fuzz/corpus
 cd fuzz
-cargo fuzz build -s none --release --debug-assertions "${targets[@]:0:1}" >/dev/null 2>&1 || true
+cargo fuzz build -s none "${profile[@]}" --debug-assertions "${targets[@]:0:1}" >/dev/null 2>&1 || true
 status=0
 for t in "${targets[@]}"; do
   log="$root/target/fuzz-$t.log"
   mkdir -p "$root/target" "artifacts/$t"
-  if cargo fuzz run -s none --release --debug-assertions "$t" "corpus/$t" -- -max_total_time="$secs" -rss_limit_mb=2048 -max_len=65536 -print_final_stats=1 >"$log" 2>&1; then
+  if cargo fuzz run -s none "${profile[@]}" --debug-assertions "$t" "corpus/$t" -- -max_total_time="$secs" -rss_limit_mb=2048 -max_len=65536 -print_final_stats=1 >"$log" 2>&1; then
     execs=$(grep -E "^stat::number_of_executed_units" "$log" | awk '{print $2}')
     echo "$t: ${secs} s, ${execs:-?} executions, no crash"
   else

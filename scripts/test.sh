@@ -59,8 +59,9 @@ for t in shipped_segmentation_geometry_matches_pynrrd real_kidney_with_implanted
   fi
 done
 step "skip without the data"
-# Fuzz smoke: every parser target for 5 s (the documented run: fuzz/run.sh 60).
-./fuzz/run.sh 5
+# Fuzz smoke: every parser target for 5 s, built unoptimised (about 2 min instead of 5 on 2
+# cores, 10-30x fewer executions; the documented run: fuzz/run.sh 60, optimised).
+FUZZ_PROFILE=dev ./fuzz/run.sh 5
 step "fuzz smoke"
 if [ ! -f "$data_file" ]; then
   echo "scripts/test.sh: skipped the tests that need the real kidney phantom (not found at $data_file; SKIPPED lines above)" >&2
