@@ -740,23 +740,21 @@ impl Plan {
         let t = std::time::Instant::now();
         let grid = match (reg.icp.metric, reg.ensemble_grid_mm) {
             (IcpMetric::PointToPlane, Some(h)) if reg.ensemble_grid_calibration < opts.n_registrations => {
-                use crate::registration::grid::{reach_box, GridTarget};
+                use crate::registration::grid::{reach_box, GridField, GridTarget};
                 let reach = self.ensemble_reach_mm(&swab_image, noise.used_mm);
+                // A grid made already serves when it has this cell and covers the swab's reach.
+                let (lo, hi) = reach_box(&swab_image, reach);
+                let fits = |cell: f64, g: &GridField| cell == h && g.covers(&lo, &hi);
                 match source {
                     GridSource::Own => Some(GridTarget::around(&self.case.surface, &swab_image, reach, h, target)?),
-                    GridSource::Shared(f) => {
-                        let (lo, hi) = reach_box(&swab_image, reach);
-                        if f.cell_mm() == h && f.covers(&lo, &hi) {
-                            Some(GridTarget::from_field(f.clone(), target))
-                        } else {
-                            tracing::debug!("ensemble: the shared distance grid does not cover this swab's reach ({reach:.1} mm): a grid of its own");
-                            Some(GridTarget::around(&self.case.surface, &swab_image, reach, h, target)?)
-                        }
+                    GridSource::Shared(f) if fits(f.cell_mm(), f) => Some(GridTarget::from_field(f.clone(), target)),
+                    GridSource::Shared(_) => {
+                        tracing::debug!("ensemble: the shared distance grid does not cover this swab's reach ({reach:.1} mm): a grid of its own");
+                        Some(GridTarget::around(&self.case.surface, &swab_image, reach, h, target)?)
                     }
                     GridSource::Cache(c) => {
-                        let (lo, hi) = reach_box(&swab_image, reach);
                         let mut kept = c.grid.lock().unwrap_or_else(|e| e.into_inner());
-                        match kept.as_ref().filter(|(cell, g)| *cell == h && g.covers(&lo, &hi)) {
+                        match kept.as_ref().filter(|(cell, g)| fits(*cell, g)) {
                             Some((_, g)) => Some(GridTarget::from_field(g.clone(), target)),
                             None => {
                                 // Room for the swab to grow: RunCache::GRID_ROOM_MM more on every side.

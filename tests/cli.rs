@@ -486,7 +486,7 @@ fn plan_accepts_a_nifti_labelmap_a_separate_tumor_file_and_an_stl_surface() {
 /// always a whole run (the previous one or the new one), never half-written or missing.
 #[test]
 fn sigkill_during_a_run_never_leaves_a_half_written_output() {
-    let parent = tempfile::tempdir_in(env!("CARGO_TARGET_TMPDIR")).unwrap();
+    let parent = common::tempdir();
     let out = parent.path().join("run");
     let args = |o: &Path| -> Vec<String> { ["demo", "--nr", "400", "--alpha", "0.05", "--overwrite", "--out", o.to_str().unwrap()].map(String::from).to_vec() };
     let whole = |dir: &Path| -> Vec<String> {
@@ -530,7 +530,7 @@ fn sigkill_during_a_run_never_leaves_a_half_written_output() {
 /// first margin to the last; the figures are written.
 #[test]
 fn preview_replays_the_live_preview_on_the_traced_swab() {
-    let d = tempfile::tempdir_in(env!("CARGO_TARGET_TMPDIR")).unwrap();
+    let d = common::tempdir();
     let out = d.path().join("pv");
     let o = run(&["preview", "--every", "125", "--out", out.to_str().unwrap(), "--json", "--quiet"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));

@@ -14,6 +14,8 @@
 //! `cargo modules dependencies --lib --acyclic` answers the same question; it needs
 //! rust-analyzer's crates, a long build, where this needs `syn`.
 
+mod common;
+
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
@@ -415,7 +417,7 @@ fn architecture_md_shows_the_layers_the_code_has() {
 /// and not where the only way back is test code or a doc comment.
 #[test]
 fn the_check_finds_a_planted_circle_and_ignores_tests_and_docs() {
-    let d = tempfile::tempdir_in(env!("CARGO_TARGET_TMPDIR")).unwrap();
+    let d = common::tempdir();
     let w = |rel: &str, text: &str| {
         let p = d.path().join(rel);
         std::fs::create_dir_all(p.parent().unwrap()).unwrap();

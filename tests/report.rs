@@ -1,6 +1,8 @@
 //! The planning report in a real browser, the calibration run, and reproducibility across
 //! thread counts.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -43,7 +45,7 @@ fn chromium() -> PathBuf {
 
 #[test]
 fn chromium_is_found_under_each_name_debian_and_ubuntu_use() {
-    let dir = tempfile::tempdir_in(env!("CARGO_TARGET_TMPDIR")).unwrap();
+    let dir = common::tempdir();
     let (a, b) = (dir.path().join("a"), dir.path().join("b"));
     std::fs::create_dir_all(&a).unwrap();
     std::fs::create_dir_all(&b).unwrap();
@@ -81,7 +83,7 @@ fn coloured_pixels(png_path: &Path) -> usize {
 
 #[test]
 fn report_html_is_self_contained_and_renders_its_figures_offline_in_chromium() {
-    let dir = tempfile::tempdir_in(env!("CARGO_TARGET_TMPDIR")).unwrap();
+    let dir = common::tempdir();
     let out = dir.path().join("demo");
     demo(&out, 2);
     let html = std::fs::read_to_string(out.join("report.html")).unwrap();
@@ -155,7 +157,7 @@ fn refuted_rows(j: &Value, method: &str) -> usize {
 
 #[test]
 fn validate_keeps_the_promise_nominally_and_refutes_a_misstated_model() {
-    let dir = tempfile::tempdir_in(env!("CARGO_TARGET_TMPDIR")).unwrap();
+    let dir = common::tempdir();
     let quick = ["--surgeries", "8", "--registrations", "400", "--alphas", "0.1,0.05", "--out-of-sample", "0"];
     // Nominal, told half the swab noise (σ from the residuals, --sigma a floor): not refuted,
     // exit 0, the files written. (8 surgeries cannot keep a row: 0 of 8 has an upper end of
@@ -231,7 +233,7 @@ fn validate_keeps_the_promise_nominally_and_refutes_a_misstated_model() {
 fn validate_shards_run_by_gnu_parallel_merge_into_the_unsharded_run_byte_for_byte() {
     let has_parallel = Command::new("parallel").arg("--version").output().is_ok_and(|o| String::from_utf8_lossy(&o.stdout).contains("GNU parallel"));
     assert!(has_parallel, "GNU parallel is missing: scripts/setup-debian.sh installs it (Debian package parallel)");
-    let dir = tempfile::tempdir_in(env!("CARGO_TARGET_TMPDIR")).unwrap();
+    let dir = common::tempdir();
     let d = dir.path();
     let exe = env!("CARGO_BIN_EXE_safemargin");
     let args = ["--surgeries", "3", "--registrations", "200", "--alphas", "0.1", "--out-of-sample", "1", "--quiet"];
@@ -292,7 +294,7 @@ fn without_timings(v: &mut Value) {
 
 #[test]
 fn outputs_are_byte_identical_across_runs_and_thread_counts() {
-    let dir = tempfile::tempdir_in(env!("CARGO_TARGET_TMPDIR")).unwrap();
+    let dir = common::tempdir();
     let runs: Vec<PathBuf> = [(1, "a"), (2, "b"), (2, "c")]
         .iter()
         .map(|(t, n)| {

@@ -2,6 +2,8 @@
 //! (`launch_scripts/netns.sh`): bag replay → swab → compute → latched outputs; fault
 //! injection and refused requests; SIGKILL mid-swab and restart; unreadable plan files.
 
+mod common;
+
 use std::collections::HashMap;
 use std::path::Path;
 use std::process::Command;
@@ -231,7 +233,7 @@ fn bags_interoperate_with_rosbags_and_mcap_ros2() {
         assert_eq!(fp[3], "PSM1_base");
     }
     // Written by rosbags (zstd chunks, NAME.mcap), read by us.
-    let dir = tempfile::tempdir_in(env!("CARGO_TARGET_TMPDIR")).unwrap();
+    let dir = common::tempdir();
     let bag = dir.path().join("pybag");
     let out = Command::new(&py).arg(&script).arg("write").arg(&bag).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));

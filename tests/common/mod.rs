@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 /// share. Kept in a static by each file (a static is never dropped, so a `TempDir` there
 /// would leak a copy of every output into the system's temporary folder on each run); this
 /// one holds at most the last run's outputs.
+#[allow(dead_code)] // not every test file shares a folder
 pub fn fresh_target_dir(name: &str) -> PathBuf {
     let d = Path::new(env!("CARGO_TARGET_TMPDIR")).join(name);
     if d.exists() {
@@ -13,4 +14,11 @@ pub fn fresh_target_dir(name: &str) -> PathBuf {
     }
     std::fs::create_dir_all(&d).unwrap();
     d
+}
+
+/// A temporary folder under Cargo's target folder (removed when dropped), not in a system
+/// temporary folder that may be small.
+#[allow(dead_code)] // not every test file makes one
+pub fn tempdir() -> tempfile::TempDir {
+    tempfile::tempdir_in(env!("CARGO_TARGET_TMPDIR")).unwrap()
 }
