@@ -10,15 +10,18 @@
 #   N=20 bench/validate.sh nominal tumors    some scenarios, 20 surgeries each
 #   bench/validate.sh --profile              the per-phase profile and the figure of merit
 #                                            (surgeries per minute on this machine) of a small
-#                                            run, and of BEFORE=<commit> (built in a scratch
-#                                            worktree) or BEFORE_BIN=<binary> when given
+#                                            run; with BEFORE=<commit> (built in a scratch
+#                                            worktree) or BEFORE_BIN=<binary>, both figures
+#                                            measured interleaved with the same settings
 #
 # Settings (environment): N, NOMINAL_N, ALPHAS (0.1,0.05; nominal NOMINAL_ALPHAS 0.1,0.05,0.01),
 # NR (registrations per surgery, default 2000; per-alpha: --nr-per-alpha, ⌈20/α⌉ per α), SHARDS (default: the
 # cores), HOSTS (GNU parallel --sshlogin list; the binary must be at the same path there),
 # RUNS (slice directories, default target/validate-campaign), OUT (default
 # bench/results/validate), EXTRA (more validate flags); with --profile, PROFILE_N (surgeries,
-# default 6) and CAMPAIGN_N (the campaign size the set-up is spread over, default 200).
+# default 6), CAMPAIGN_N (the campaign size the set-up is spread over, default 200),
+# PAIR_ROUNDS (before/after rounds, default 2) and PAIR_OUT (the pair's JSON, default
+# RUNS/pair.json).
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 source "$root/bench/lib.sh"
@@ -60,18 +63,63 @@ PY
     fi
     python3 -c "import sys; n, t = int(sys.argv[1]), float(sys.argv[2]) - float(sys.argv[3]); print(f'  wall {t:.1f} s for {n} surgeries: {60*n/t:.2f} surgeries per minute (load average {open(\"/proc/loadavg\").read().split()[0]})')" "$n" "$end" "$start"
   }
-  if [ -n "${BEFORE_BIN:-}" ]; then
-    prof "$BEFORE_BIN" before --out-of-sample 0
-  elif [ -n "${BEFORE:-}" ]; then
+  before_bin="${BEFORE_BIN:-}"
+  if [ -z "$before_bin" ] && [ -n "${BEFORE:-}" ]; then
     # The binary of commit BEFORE, built in a scratch worktree (its own target/).
     wt="$runs/before-src"
     [ -d "$wt" ] || git -C "$root" worktree add --detach "$wt" "$BEFORE" >/dev/null
     cargo build --release --quiet --manifest-path "$wt/Cargo.toml" --bin safemargin
-    prof "$wt/target/release/safemargin" before --out-of-sample 0
+    before_bin="$wt/target/release/safemargin"
   fi
   if [ "${NR:-2000}" = per-alpha ]; then nr=(--nr-per-alpha); else nr=(--registrations "${NR:-2000}"); fi
-  prof "$bin" after-phases --jobs 1 --alphas "${ALPHAS:-0.1,0.05}" "${nr[@]}" --out-of-sample 0
-  prof "$bin" after --alphas "${ALPHAS:-0.1,0.05}" "${nr[@]}" --out-of-sample 0
+  settings=(--alphas "${ALPHAS:-0.1,0.05}" "${nr[@]}" --out-of-sample 0)
+  prof "$bin" after-phases --jobs 1 "${settings[@]}"
+  if [ -z "$before_bin" ]; then
+    prof "$bin" after "${settings[@]}"
+    exit 0
+  fi
+  # Before against after: the same settings, on the same host, interleaved (before, after,
+  # before, after: PAIR_ROUNDS rounds), each binary as it runs by default. A round runs 1 and
+  # 1 + PROFILE_N surgeries; their difference is the cost of PROFILE_N surgeries without the
+  # set-up, which works for a binary that writes no profile.json. Only a pair measured this
+  # way is a speed-up: the host's speed varies by half between days.
+  echo "== before against after, interleaved: ${settings[*]}" >&2
+  python3 - "$before_bin" "$bin" "$n" "${PAIR_ROUNDS:-2}" "${CAMPAIGN_N:-200}" "${PAIR_OUT:-$runs/pair.json}" "$runs/pair" "${BEFORE:-$before_bin}" "$(git -C "$root" rev-parse --short HEAD)$(git -C "$root" diff --quiet || echo '+dirty')" "${settings[@]}" <<'PY'
+import json, os, resource, statistics, subprocess, sys, time
+before, after, n, rounds, campaign, out, scratch, before_name, after_name = sys.argv[1:10]
+n, rounds, campaign, flags = int(n), int(rounds), int(campaign), sys.argv[10:]
+threads = os.cpu_count()
+def run(binary, surgeries, d):
+    r0, t0 = resource.getrusage(resource.RUSAGE_CHILDREN), time.monotonic()
+    p = subprocess.run([binary, "validate", "--quiet", "--overwrite", "--scenario", "nominal", "--surgeries", str(surgeries), "--out", d, *flags], stdout=subprocess.DEVNULL)
+    wall, r1 = time.monotonic() - t0, resource.getrusage(resource.RUSAGE_CHILDREN)
+    if p.returncode not in (0, 3):
+        sys.exit(f"{binary} validate failed (exit {p.returncode})")
+    return wall, (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
+result = {"command": "bench/validate.sh --profile (BEFORE / BEFORE_BIN)", "scenario": "nominal", "flags": flags, "surgeries": n, "rounds": rounds, "threads": threads, "campaign_n": campaign, "before": before_name, "after": after_name, "load_average_before": os.getloadavg(), "runs": {"before": [], "after": []}}
+for r in range(rounds):
+    for label, binary in (("before", before), ("after", after)):
+        w1, c1 = run(binary, 1, f"{scratch}/{label}-1")
+        wn, cn = run(binary, 1 + n, f"{scratch}/{label}-{1 + n}")
+        cpu, wall = (cn - c1) / n, (wn - w1) / n
+        result["runs"][label].append({"one": {"wall_s": w1, "cpu_s": c1}, "more": {"surgeries": 1 + n, "wall_s": wn, "cpu_s": cn}, "cpu_per_surgery_s": cpu, "wall_per_surgery_s": wall, "setup_cpu_s": c1 - cpu})
+        print(f"  {label} round {r + 1}: {cpu:.2f} CPU s and {wall:.2f} s wall per surgery, set-up {c1 - cpu:.2f} CPU s", file=sys.stderr)
+result["load_average_after"] = os.getloadavg()
+for label in ("before", "after"):
+    rs = result["runs"][label]
+    cpu = statistics.median(x["cpu_per_surgery_s"] for x in rs)
+    setup = statistics.median(x["setup_cpu_s"] for x in rs)
+    wall = statistics.median(x["wall_per_surgery_s"] for x in rs)
+    per = cpu + setup / campaign
+    result[label + "_summary"] = {"cpu_per_surgery_s": cpu, "setup_cpu_s": setup, "wall_per_surgery_s": wall, "surgeries_per_cpu_minute": threads * 60 / per, "surgeries_per_minute": 60 / wall}
+b, a = result["before_summary"], result["after_summary"]
+result["ratio_cpu"] = a["surgeries_per_cpu_minute"] / b["surgeries_per_cpu_minute"]
+result["ratio_wall"] = a["surgeries_per_minute"] / b["surgeries_per_minute"]
+json.dump(result, open(out, "w"), indent=2)
+for label, x in (("before", b), ("after", a)):
+    print(f"  {label}: {x['surgeries_per_cpu_minute']:.1f} surgeries per minute of {threads} dedicated cores (set-up spread over {campaign}), {x['surgeries_per_minute']:.1f} per minute of wall time")
+print(f"  after / before: {result['ratio_cpu']:.2f}x (CPU), {result['ratio_wall']:.2f}x (wall); {out}")
+PY
   exit 0
 fi
 
