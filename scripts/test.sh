@@ -3,10 +3,10 @@
 # (scripts/setup-debian.sh says which; a no-op when none is) and the docs check
 # (scripts/check-docs.py, seconds); then the rest of the set-up, each step a no-op when done:
 # the pinned Python interop environment (target/pyenv) and real ROS 2 Jazzy with our msg/
-# built by rosidl (target/rosenv); then the cargo-deny license / source check and clippy with warnings as
-# errors; then every Rust test (unit, integration, doc) in release mode (the end-to-end tests
-# run the real pipeline; the DDS ones in private network namespaces, which needs root); then
-# a short cargo-fuzz smoke run of every parser.
+# built by rosidl (target/rosenv), in the background while the cargo-deny license / source
+# check and clippy with warnings as errors run; then every Rust test (unit, integration,
+# doc) in release mode (the end-to-end tests run the real pipeline; the DDS ones in private
+# network namespaces, which needs root); then a short cargo-fuzz smoke run of every parser.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 # Each step's end and the time so far (CI allows 90 min; we aim well under 30).
@@ -33,9 +33,14 @@ mkdir -p "$TMPDIR"
 python3 scripts/check-docs.py --self-test
 python3 scripts/check-docs.py
 step docs
-./scripts/setup-python.sh
-./scripts/setup-ros.sh
-step set-up
+# The two Python environments (mostly pip, one core) in the background while the supply-chain
+# check and clippy use both cores; their output is shown, and a failure stops here, before
+# the tests (a failure before that stops them too).
+envs_log="$(pwd)/target/setup-envs.log"
+# (Its own process group, so that an early failure stops pip too.)
+setsid bash -c './scripts/setup-python.sh && ./scripts/setup-ros.sh' >"$envs_log" 2>&1 &
+envs=$!
+trap 'kill -- "-$envs" 2>/dev/null || true' EXIT
 ./scripts/supply-chain.sh
 # Lint gate: clippy on every target, warnings are errors (skipped, and said so, where the
 # clippy component is not installed).
@@ -45,6 +50,15 @@ else
   echo "scripts/test.sh: cargo clippy is not installed; lint gate skipped" >&2
 fi
 step "supply chain and clippy"
+envs_ok=0
+wait "$envs" || envs_ok=$?
+trap - EXIT
+cat "$envs_log" >&2
+if [ "$envs_ok" -ne 0 ]; then
+  echo "scripts/test.sh: setting up the Python environments failed (above)" >&2
+  exit 1
+fi
+step "set-up (Python environments)"
 cargo test --release
 step tests
 # The same tests without the data: they must skip, and say which and why (what a clone of

@@ -40,11 +40,16 @@ fn demo() -> &'static Path {
     })
 }
 
-fn python() -> PathBuf {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let st = Command::new(root.join("scripts/setup-python.sh")).status().expect("run scripts/setup-python.sh");
-    assert!(st.success(), "scripts/setup-python.sh failed");
-    root.join("target/pyenv/bin/python")
+/// The interop environment's Python, set up once (scorings run at once must not race its
+/// set-up).
+fn python() -> &'static Path {
+    static P: OnceLock<PathBuf> = OnceLock::new();
+    P.get_or_init(|| {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+        let st = Command::new(root.join("scripts/setup-python.sh")).status().expect("run scripts/setup-python.sh");
+        assert!(st.success(), "scripts/setup-python.sh failed");
+        root.join("target/pyenv/bin/python")
+    })
 }
 
 fn score(run: &Path, ensemble: &Path, segment: &str) -> Value {
@@ -64,16 +69,22 @@ fn an_independent_scorer_reproduces_the_risk_in_sample_and_the_promise_holds_out
     // get its ensemble.csv).
     let fresh = tmp().join("fresh");
     ok(&["demo", "--quiet", "--seed", "2", "--methods", "uniform", "--out", fresh.to_str().unwrap()]);
-    for (i, segment) in ["margin", "uniform margin"].iter().enumerate() {
+    // The four scorings (two margins, in sample and fresh) at once: each is one Python process.
+    let segments = ["margin", "uniform margin"];
+    let fresh_csv = fresh.join("ensemble.csv");
+    let own_csv = run.join("ensemble.csv");
+    let scored: Vec<(Value, Value)> = std::thread::scope(|sc| {
+        let jobs: Vec<_> = segments.iter().map(|segment| (sc.spawn(|| score(run, &own_csv, segment)), sc.spawn(|| score(run, &fresh_csv, segment)))).collect();
+        jobs.into_iter().map(|(a, b)| (a.join().unwrap(), b.join().unwrap())).collect()
+    });
+    for (i, (segment, (own, out))) in segments.iter().zip(scored).enumerate() {
         let m = &report["margins"][i];
-        let own = score(run, &run.join("ensemble.csv"), segment);
         let n = own["members"].as_u64().unwrap();
         assert_eq!(n, 25_000);
         assert_eq!(own["positives"].as_u64(), m["hits"].as_u64(), "{segment}: the independent scorer and the engine count different members");
         assert_eq!(own["risk"].as_f64(), m["risk"].as_f64());
         assert!(own["risk"].as_f64().unwrap() <= alpha, "{segment}: {own}");
         assert_eq!(own["touching"].as_u64(), Some(0), "{segment}: a shell voxel touches the tumor: the cut surface meets it with no error at all");
-        let out = score(run, &fresh.join("ensemble.csv"), segment);
         let r = out["risk"].as_f64().unwrap();
         let limit = alpha + 3.0 * (alpha * (1.0 - alpha) / n as f64).sqrt();
         eprintln!("{segment}: in sample {} (reported {}), fresh ensemble {r} (limit {limit:.4})", own["risk"], m["risk"]);
