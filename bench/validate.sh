@@ -96,7 +96,9 @@ def run(binary, surgeries, d):
     if p.returncode not in (0, 3):
         sys.exit(f"{binary} validate failed (exit {p.returncode})")
     return wall, (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
-result = {"command": "bench/validate.sh --profile (BEFORE / BEFORE_BIN)", "scenario": "nominal", "flags": flags, "surgeries": n, "rounds": rounds, "threads": threads, "campaign_n": campaign, "before": before_name, "after": after_name, "load_average_before": os.getloadavg(), "runs": {"before": [], "after": []}}
+# The command as it was run: the settings it read from the environment, then the script.
+env = [f"{k}={os.environ[k]}" for k in ("BEFORE", "BEFORE_BIN", "PROFILE_N", "NR", "ALPHAS", "PAIR_ROUNDS", "CAMPAIGN_N") if os.environ.get(k)]
+result = {"command": " ".join(env + ["bench/validate.sh --profile"]), "scenario": "nominal", "flags": flags, "surgeries": n, "rounds": rounds, "threads": threads, "campaign_n": campaign, "before": before_name, "after": after_name, "load_average_before": os.getloadavg(), "runs": {"before": [], "after": []}}
 for r in range(rounds):
     for label, binary in (("before", before), ("after", after)):
         w1, c1 = run(binary, 1, f"{scratch}/{label}-1")
