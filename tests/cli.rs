@@ -2,6 +2,7 @@
 //! kidney, out-of-sample check, files re-read by independent Python readers, and bad input.
 
 mod common;
+use common::python;
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
@@ -47,15 +48,6 @@ fn shared(test: &str, rel: &str) -> Option<PathBuf> {
     // Straight to the terminal: libtest captures print!/eprint!, not the stream itself.
     let _ = std::io::Write::write_all(&mut std::io::stderr(), format!("SKIPPED {why}\n").as_bytes());
     None
-}
-
-fn python() -> PathBuf {
-    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("target/pyenv/bin/python");
-    if !p.exists() {
-        let st = Command::new(Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/setup-python.sh")).status().expect("run scripts/setup-python.sh");
-        assert!(st.success(), "scripts/setup-python.sh failed");
-    }
-    p
 }
 
 fn py_info(file: &Path) -> Value {

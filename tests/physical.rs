@@ -7,6 +7,7 @@
 //!   voxel region they stand for, and enclose it.
 
 mod common;
+use common::python;
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -37,18 +38,6 @@ fn demo() -> &'static Path {
         let out = tmp().join("demo");
         ok(&["demo", "--quiet", "--out", out.to_str().unwrap()]);
         out
-    })
-}
-
-/// The interop environment's Python, set up once (scorings run at once must not race its
-/// set-up).
-fn python() -> &'static Path {
-    static P: OnceLock<PathBuf> = OnceLock::new();
-    P.get_or_init(|| {
-        let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-        let st = Command::new(root.join("scripts/setup-python.sh")).status().expect("run scripts/setup-python.sh");
-        assert!(st.success(), "scripts/setup-python.sh failed");
-        root.join("target/pyenv/bin/python")
     })
 }
 

@@ -3,6 +3,7 @@
 //! injection and refused requests; SIGKILL mid-swab and restart; unreadable plan files.
 
 mod common;
+use common::python;
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -191,13 +192,6 @@ fn unreadable_plan_files_are_reported_and_the_node_keeps_serving() {
     assert!(r["status"]["message"].as_str().unwrap().contains("plan not loaded"));
 }
 
-fn python() -> std::path::PathBuf {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let st = Command::new(root.join("scripts/setup-python.sh")).status().expect("run scripts/setup-python.sh");
-    assert!(st.success(), "scripts/setup-python.sh failed");
-    root.join("target/pyenv/bin/python")
-}
-
 #[test]
 fn a_cyclonedds_client_calls_the_services_and_joins_late() {
     python();
@@ -219,7 +213,7 @@ fn bags_interoperate_with_rosbags_and_mcap_ros2() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let script = root.join("tests/interop/bag_interop.py");
     // Ours, read by rosbags and by mcap + mcap_ros2.
-    let out = Command::new(&py).arg(&script).arg("read").arg(root.join("bags/phantom_swab")).output().unwrap();
+    let out = Command::new(py).arg(&script).arg("read").arg(root.join("bags/phantom_swab")).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let v: Value = serde_json::from_slice(&out.stdout).unwrap();
     let (info, msgs) = safemargin::bag::read_bag(&root.join("bags/phantom_swab")).unwrap();
@@ -235,7 +229,7 @@ fn bags_interoperate_with_rosbags_and_mcap_ros2() {
     // Written by rosbags (zstd chunks, NAME.mcap), read by us.
     let dir = common::tempdir();
     let bag = dir.path().join("pybag");
-    let out = Command::new(&py).arg(&script).arg("write").arg(&bag).output().unwrap();
+    let out = Command::new(py).arg(&script).arg("write").arg(&bag).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let (info, msgs) = safemargin::bag::read_bag(&bag).unwrap();
     assert_eq!(info.messages, 102);

@@ -22,3 +22,17 @@ pub fn fresh_target_dir(name: &str) -> PathBuf {
 pub fn tempdir() -> tempfile::TempDir {
     tempfile::tempdir_in(env!("CARGO_TARGET_TMPDIR")).unwrap()
 }
+
+/// The interop environment's Python (`target/pyenv`), set up once per test file by
+/// `scripts/setup-python.sh` (a no-op when it is ready), so that tests running at once do
+/// not race its set-up.
+#[allow(dead_code)] // not every test file runs Python
+pub fn python() -> &'static Path {
+    static P: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+    P.get_or_init(|| {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+        let st = std::process::Command::new(root.join("scripts/setup-python.sh")).status().expect("run scripts/setup-python.sh");
+        assert!(st.success(), "scripts/setup-python.sh failed");
+        root.join("target/pyenv/bin/python")
+    })
+}
