@@ -227,9 +227,10 @@ const NOT_AT_RISK: u8 = 2;
 
 /// What growths on one working grid under one ensemble share: whether each voxel is at risk
 /// ([`TransferBase::AtRisk`]: it lands inside the tumor under one of the first
-/// [`AT_RISK_SAMPLE`] members) and its variable ranking key. Both are properties of the voxel,
-/// the ensemble, the nearest rule and the criterion alone, so margins grown for several α or
-/// both methods compute each once. Under deformed members it also keeps, per member, the
+/// [`AT_RISK_SAMPLE`] members) and its squared Mahalanobis distance (the variable ranking key,
+/// and the point risk of every final-shell voxel, whichever the method). Both are properties
+/// of the voxel, the ensemble, the nearest rule and the criterion alone, so margins grown for
+/// several α or both methods compute each once. Under deformed members it also keeps, per member, the
 /// voxels its test proved misses (a pure function of the member and the voxel: a member whose
 /// hit moves into the margin is searched again without testing them again, in this growth or
 /// the next). Use a cache with one model only.
@@ -278,18 +279,21 @@ pub fn grow_with(roi: &Roi, model: &RiskModel, method: Method, opts: &GrowOption
     // Member i's memo, locked (one member per task: never contended within a growth).
     let memo_of = |i: usize| misses.map(|m| m[i].lock().unwrap_or_else(|e| e.into_inner()));
     let grow_mm = roi.footprint_growth(opts.criterion);
-    let key_of = |idx: u32| match method {
-        Method::Variable => {
-            let slot = &cache.keys[idx as usize];
-            let known = f64::from_bits(slot.load(Ordering::Relaxed));
-            if known.is_nan() {
-                let k = roi.mahalanobis_d2(model, idx as usize, opts.nearest_rule, grow_mm);
-                slot.store(k.to_bits(), Ordering::Relaxed);
-                k
-            } else {
-                known
-            }
+    // A voxel's squared Mahalanobis key, computed once per cache (a function of the voxel,
+    // the model, the rule and the criterion).
+    let mahalanobis_d2 = |idx: u32| {
+        let slot = &cache.keys[idx as usize];
+        let known = f64::from_bits(slot.load(Ordering::Relaxed));
+        if known.is_nan() {
+            let k = roi.mahalanobis_d2(model, idx as usize, opts.nearest_rule, grow_mm);
+            slot.store(k.to_bits(), Ordering::Relaxed);
+            k
+        } else {
+            known
         }
+    };
+    let key_of = |idx: u32| match method {
+        Method::Variable => mahalanobis_d2(idx),
         Method::Uniform => roi.dist_mm[idx as usize],
     };
     // Seconds spent on the at-risk sample, the ranking keys, the members' scans, the shell's
@@ -389,7 +393,7 @@ pub fn grow_with(roi: &Roi, model: &RiskModel, method: Method, opts: &GrowOption
             // The variable margin's keys are these distances already.
             let shell_mahalanobis = match method {
                 Method::Variable => shell.iter().map(|e| e.key.sqrt()).collect(),
-                Method::Uniform => idx.par_iter().map(|&i| roi.mahalanobis_d2(model, i as usize, opts.nearest_rule, grow_mm).sqrt()).collect(),
+                Method::Uniform => idx.par_iter().map(|&i| mahalanobis_d2(i).sqrt()).collect(),
             };
             return Ok(GrowResult { method, margin, shell: idx, log, hits, n_members: n, risk, risk_upper: upper, shell_mahalanobis, seconds: start.elapsed().as_secs_f64() });
         }
@@ -589,6 +593,42 @@ mod tests {
         let ux = thickness_along(&roi, &uni.margin, Vector3::x());
         let uz = thickness_along(&roi, &uni.margin, Vector3::z());
         assert!((ux - uz).abs() <= 0.8, "uniform {ux} vs {uz}");
+    }
+
+    #[test]
+    fn growths_sharing_a_cache_in_either_order_equal_fresh_growths_bit_for_bit() {
+        // The cache keeps the squared Mahalanobis distance of every voxel it has seen, put
+        // there by the variable margin's ranking and by the uniform margin's final-shell point
+        // risks alike: every result (margin, shell, risk, point risks) is that of a growth
+        // with a cache of its own, whatever ran first, and the point risks are the direct
+        // computation's.
+        let roi = ball_roi(4.0, 0.5, 8.0);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let (nx, nz) = (Normal::new(0.0, 0.4).unwrap(), Normal::new(0.0, 1.5).unwrap());
+        let ts: Vec<Vector3> = (0..400).map(|_| Vector3::new(nx.sample(&mut rng), nx.sample(&mut rng), nz.sample(&mut rng))).collect();
+        let model = translations(&ts);
+        let at = |alpha| GrowOptions { alpha, ..Default::default() };
+        let fresh = |m, a| grow(&roi, &model, m, &at(a), None).unwrap();
+        let same = |a: &GrowResult, b: &GrowResult| {
+            assert_eq!(a.margin, b.margin, "{}", a.method);
+            assert_eq!(a.shell, b.shell, "{}", a.method);
+            assert_eq!((a.hits, a.log.len()), (b.hits, b.log.len()), "{}", a.method);
+            let bits = |r: &GrowResult| r.shell_mahalanobis.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(a), bits(b), "{}", a.method);
+        };
+        let runs = [(Method::Variable, 0.1), (Method::Variable, 0.05), (Method::Uniform, 0.1), (Method::Uniform, 0.05)];
+        let expected: Vec<GrowResult> = runs.iter().map(|&(m, a)| fresh(m, a)).collect();
+        for r in &expected {
+            let direct: Vec<u64> = r.shell.iter().map(|&i| roi.mahalanobis_d2(&model, i as usize, NearestRule::Mahalanobis, roi.footprint_growth(Criterion::Surface)).sqrt().to_bits()).collect();
+            assert_eq!(r.shell_mahalanobis.iter().map(|x| x.to_bits()).collect::<Vec<_>>(), direct, "{}", r.method);
+        }
+        for order in [[0, 1, 2, 3], [3, 2, 1, 0]] {
+            let cache = GrowCache::new(&roi, &at(0.1));
+            for k in order {
+                let (m, a) = runs[k];
+                same(&grow_with(&roi, &model, m, &at(a), None, &cache).unwrap(), &expected[k]);
+            }
+        }
     }
 
     #[test]
