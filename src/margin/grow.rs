@@ -522,6 +522,14 @@ mod tests {
         RiskModel::new(aff, 0.4f64.powi(2) / 12.0)
     }
 
+    /// Translations of sd `xy` along x and y and `z` along z (n members, drawn from `seed`).
+    fn anisotropic(n: usize, seed: u64, xy: f64, z: f64) -> RiskModel {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let (a, b) = (Normal::new(0.0, xy).unwrap(), Normal::new(0.0, z).unwrap());
+        let ts: Vec<Vector3> = (0..n).map(|_| Vector3::new(a.sample(&mut rng), a.sample(&mut rng), b.sample(&mut rng))).collect();
+        translations(&ts)
+    }
+
     /// Extent of tumor ∪ margin from the centre along a direction, minus the tumor's.
     fn thickness_along(roi: &Roi, margin: &[u8], dir: Vector3) -> f64 {
         let mut t_end = 0.0;
@@ -564,10 +572,7 @@ mod tests {
     #[test]
     fn anisotropic_error_gives_thicker_margin_along_noisy_axis_and_less_volume_than_uniform() {
         let roi = ball_roi(5.0, 0.4, 9.0);
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
-        let (nx, nz) = (Normal::new(0.0, 0.3).unwrap(), Normal::new(0.0, 2.0).unwrap());
-        let ts: Vec<Vector3> = (0..1000).map(|_| Vector3::new(nx.sample(&mut rng), nx.sample(&mut rng), nz.sample(&mut rng))).collect();
-        let model = translations(&ts);
+        let model = anisotropic(1000, 11, 0.3, 2.0);
         let opts = GrowOptions { alpha: 0.05, ..Default::default() };
         let var = grow(&roi, &model, Method::Variable, &opts, None).unwrap();
         let uni = grow(&roi, &model, Method::Uniform, &opts, None).unwrap();
@@ -603,10 +608,7 @@ mod tests {
         // with a cache of its own, whatever ran first, and the point risks are the direct
         // computation's.
         let roi = ball_roi(4.0, 0.5, 8.0);
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
-        let (nx, nz) = (Normal::new(0.0, 0.4).unwrap(), Normal::new(0.0, 1.5).unwrap());
-        let ts: Vec<Vector3> = (0..400).map(|_| Vector3::new(nx.sample(&mut rng), nx.sample(&mut rng), nz.sample(&mut rng))).collect();
-        let model = translations(&ts);
+        let model = anisotropic(400, 5, 0.4, 1.5);
         let at = |alpha| GrowOptions { alpha, ..Default::default() };
         let fresh = |m, a| grow(&roi, &model, m, &at(a), None).unwrap();
         let same = |a: &GrowResult, b: &GrowResult| {
@@ -635,10 +637,7 @@ mod tests {
     fn mahalanobis_nearest_rule_needs_less_margin_than_euclidean_nearest_under_anisotropic_error() {
         // The brief's synthetic case: error sd (0.5, 0.5, 2) mm, 8 mm tumor, alpha = 0.01.
         let roi = ball_roi(4.0, 0.4, 16.0);
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(21);
-        let (a, b) = (Normal::new(0.0, 0.5).unwrap(), Normal::new(0.0, 2.0).unwrap());
-        let ts: Vec<Vector3> = (0..2000).map(|_| Vector3::new(a.sample(&mut rng), a.sample(&mut rng), b.sample(&mut rng))).collect();
-        let model = translations(&ts);
+        let model = anisotropic(2000, 21, 0.5, 2.0);
         let vol = |rule| {
             let r = grow(&roi, &model, Method::Variable, &GrowOptions { alpha: 0.01, nearest_rule: rule, ..Default::default() }, None).unwrap();
             assert!(r.risk <= 0.01);
