@@ -230,10 +230,10 @@ const NOT_AT_RISK: u8 = 2;
 /// [`AT_RISK_SAMPLE`] members) and its squared Mahalanobis distance (the variable ranking key,
 /// and the point risk of every final-shell voxel, whichever the method). Both are properties
 /// of the voxel, the ensemble, the nearest rule and the criterion alone, so margins grown for
-/// several α or both methods compute each once. Under deformed members it also keeps, per member, the
-/// voxels its test proved misses (a pure function of the member and the voxel: a member whose
-/// hit moves into the margin is searched again without testing them again, in this growth or
-/// the next). Use a cache with one model only.
+/// several α or both methods compute each once. Under deformed members it also keeps, per
+/// member, the voxels its test proved misses (a pure function of the member and the voxel: a
+/// member whose hit moves into the margin is searched again without testing them again, in
+/// this growth or the next). Use a cache with one model only.
 pub struct GrowCache {
     at_risk: Vec<AtomicU8>,
     /// Per member (made by the first growth under deformed members): its proven misses.
